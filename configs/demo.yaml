@@ -7,7 +7,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1500
+  max_steps: 2000
   gradient_clip_val: 1.0
   log_every_n_steps: 25
   enable_progress_bar: false
@@ -49,7 +49,7 @@ model:
     expert: {depth: 3, dim: 64, heads: 4, head_dim: 24, cond_heads: 2, mlp_hidden: 256, time_embed_dim: 64}
     optimizer:
       class_path: torch.optim.AdamW
-      init_args: {lr: 1.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}
+      init_args: {lr: 2.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}
     warmup_fraction: 0.05
     latent_map_every_n_steps: 250
 data:

@@ -49,9 +49,16 @@ def _worker_env(cameras: tuple[str, ...], image_size: int, max_steps: int, blind
     return _ENVS[key]
 
 
-def record_demo(env: Any, seed: int) -> dict[str, Any]:
-    """Runs the expert from ``seed``; returns the trajectory arrays and whether it succeeded."""
+def record_demo(env: Any, seed: int, noise: float = 0.0) -> dict[str, Any]:
+    """Runs the expert from ``seed``; returns the trajectory arrays and whether it succeeded.
+
+    ``noise`` > 0 perturbs the executed translation (temporally correlated Gaussian, std ``noise`` in action
+    units) while the recorded action stays the expert's clean action at the visited state (DART-style noise
+    injection): the demonstrations then show how to recover from the drift a learned policy produces.
+    """
     obs = env.reset(seed=seed)
+    rng = np.random.default_rng((seed, 17))
+    drift = np.zeros(3)
     frames: dict[str, list[np.ndarray]] = {c: [] for c in env.spec.cameras}
     ee, gripper, joints, actions = [], [], [], []
     success = False
@@ -63,7 +70,11 @@ def record_demo(env: Any, seed: int) -> dict[str, Any]:
         gripper.append(state["gripper_qpos"])
         joints.append(state["joint_pos"])
         actions.append(env.expert_action())
-        obs, success = env.step(actions[-1], render=True)
+        executed = actions[-1].copy()
+        if noise > 0:
+            drift = 0.7 * drift + np.sqrt(1 - 0.7**2) * rng.normal(0.0, noise, size=3)
+            executed[:3] = np.clip(executed[:3] + drift, -1.0, 1.0)
+        obs, success = env.step(executed, render=True)
         if success:
             break
     return {
@@ -79,10 +90,10 @@ def record_demo(env: Any, seed: int) -> dict[str, Any]:
     }
 
 
-def _run_seeds(args: tuple[list[int], tuple[str, ...], int, int, bool]) -> list[dict[str, Any]]:
-    seeds, cameras, image_size, max_steps, blind = args
+def _run_seeds(args: tuple[list[int], tuple[str, ...], int, int, bool, float]) -> list[dict[str, Any]]:
+    seeds, cameras, image_size, max_steps, blind, noise = args
     env = _worker_env(cameras, image_size, max_steps, blind)
-    return [record_demo(env, seed) for seed in seeds]
+    return [record_demo(env, seed, noise) for seed in seeds]
 
 
 def _write_file(path: Path, instruction: str, demos: list[dict[str, Any]], env_args: dict[str, Any]) -> None:
@@ -120,8 +131,9 @@ def generate_demos(
     workers: int = 2,
     cameras: Sequence[str] = ("agentview",),
     image_size: int = 64,
-    max_steps: int = 60,
+    max_steps: int = 80,
     blind: bool = False,
+    noise: float = 0.0,
 ) -> dict[str, Any]:
     """Generates ``episodes`` expert attempts (seeds ``seed..seed+episodes-1``) with ``workers`` processes.
 
@@ -141,14 +153,17 @@ def generate_demos(
     os.environ.setdefault("MUJOCO_GL", select_gl_backend(sys.executable))
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     seeds = list(range(seed, seed + episodes))
-    jobs = [(seeds[i::workers], tuple(cameras), image_size, max_steps, blind) for i in range(min(workers, episodes))]
+    if noise < 0:
+        raise ValueError(f"noise={noise}: expected >= 0 (std of the executed-action perturbation)")
+    jobs = [(seeds[i::workers], tuple(cameras), image_size, max_steps, blind, noise) for i in range(min(workers, episodes))]
     if len(jobs) == 1:
         results = _run_seeds(jobs[0])
     else:
         with mp.get_context("spawn").Pool(len(jobs)) as pool:
             results = [demo for chunk in pool.map(_run_seeds, jobs) for demo in chunk]
     results.sort(key=lambda d: d["seed"])
-    env_args = {"cameras": list(cameras), "image_size": image_size, "max_steps": max_steps, "blind": blind}
+    env_args = {"cameras": list(cameras), "image_size": image_size, "max_steps": max_steps, "blind": blind,
+                "expert_noise": noise}
     files, per_instruction = [], {}
     for instruction in sorted({d["instruction"] for d in results}):
         good = [d for d in results if d["instruction"] == instruction and d["success"]]
@@ -184,11 +199,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--cameras", nargs="+", default=["agentview"], choices=sorted(CAMERA_KEYS), help="rendered cameras"
     )
     parser.add_argument("--image-size", type=int, default=64, help="square image side in pixels")
-    parser.add_argument("--max-steps", type=int, default=60, help="expert step limit per episode")
+    parser.add_argument("--max-steps", type=int, default=80, help="expert step limit per episode")
     parser.add_argument("--blind", action="store_true", help="store black images (the blind control)")
+    parser.add_argument("--noise", type=float, default=0.0,
+                        help="std of the correlated perturbation of executed actions (labels stay clean)")
     args = parser.parse_args(argv)
     summary = generate_demos(
-        args.out, args.episodes, args.seed, args.workers, args.cameras, args.image_size, args.max_steps, args.blind
+        args.out, args.episodes, args.seed, args.workers, args.cameras, args.image_size, args.max_steps, args.blind,
+        args.noise,
     )
     print(json.dumps({k: v for k, v in summary.items() if k != "files"}, indent=2))
     return summary

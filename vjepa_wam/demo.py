@@ -10,7 +10,7 @@
 Every stage is skipped when its output exists (re-running resumes).  ``--blind`` trains and evaluates the same recipe
 with every visual latent zeroed (``make demo-blind``; results in ``results/demo_blind``).
 
-    python -m vjepa_wam.demo [--blind] [--episodes 200] [--max-steps 1500] [--eval-episodes 12] [--out results/demo]
+    python -m vjepa_wam.demo [--blind] [--episodes 500] [--max-steps 1500] [--eval-episodes 12] [--out results/demo]
 """
 
 from __future__ import annotations
@@ -29,6 +29,8 @@ REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 ENCODER, TEXT_ENCODER = "vjepa2_1_tiny", "minilm_l6"
 CLIP_OFFSETS, CHUNK = ("-4", "0", "4", "8", "12", "16"), "16"
+EPISODES = 500  # expert demonstrations: 250 scenes, each with both instructions
+EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)
 
 
 def _bin(name: str) -> str:
@@ -51,7 +53,7 @@ def prepare_data(data_root: Path, raw: Path, episodes: int, log: list[dict], enc
     """Demonstrations -> shards -> stats -> text -> latents of ``encoder`` (each step only when missing)."""
     if not (raw / "demo_gen.json").is_file():
         run([sys.executable, "-m", "data_prep.demo_gen", "--out", str(raw), "--episodes", str(episodes),
-             "--workers", "2"], log)
+             "--workers", "2", "--noise", EXPERT_NOISE], log)
     prep = _bin("vjepa-wam-prep")
     if not (data_root / "manifest.json").is_file():
         run([prep, "libero-hdf5", "--src", str(raw), "--out", str(data_root), "--views", "agentview_rgb"], log)
@@ -115,7 +117,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(prog="python -m vjepa_wam.demo", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="output folder (default results/demo, results/demo_blind)")
     ap.add_argument("--data", default="results/demo/data", help="converted dataset root (shared with --blind)")
-    ap.add_argument("--episodes", type=int, default=200, help="expert demonstrations to generate")
+    ap.add_argument("--episodes", type=int, default=EPISODES, help="expert demonstrations to generate")
     ap.add_argument("--max-steps", type=int, default=None, help="training steps (default: configs/demo.yaml)")
     ap.add_argument("--eval-episodes", type=int, default=None, help="rollouts per instruction (default: config)")
     ap.add_argument("--blind", action="store_true", help="the blind control: every visual latent zeroed")

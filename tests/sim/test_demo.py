@@ -28,20 +28,32 @@ def run_expert(env: DemoEnv, seed: int) -> tuple[bool, int]:
 def test_expert_succeeds_on_a_handful_of_seeds(demo_env):
     results = [run_expert(demo_env, seed) for seed in range(10)]
     assert sum(ok for ok, _ in results) / len(results) >= 0.95
-    assert max(steps for _, steps in results) <= 45  # short episodes, well inside the 60-step limit
+    assert max(steps for _, steps in results) <= 60  # well inside the 80-step limit
 
 
 def test_a_first_contact_elsewhere_fails_the_episode(demo_env):
+    env, floor = demo_env, demo_env.floor_z
+    env.floor_z = None  # without the workspace floor (one simulator per process: a second one shares GL)
+    env.reset(seed=0, render=False)
+    down = np.array([0, 0, -1.0, 0, 0, 0, 1.0])
+    for _ in range(40):  # straight down from the start: the fingers hit the table (or a cube), not the zone first
+        _, success = env.step(down, render=False)
+        if env.spoiled:
+            break
+    assert env.spoiled and not success
+    frozen = env.eef_position()
+    results = [env.step(env.expert_action(), render=False)[1] for _ in range(30)]
+    assert not any(results) and np.allclose(env.eef_position(), frozen)  # no second chance
+    env.floor_z = floor
+
+
+def test_the_workspace_floor_keeps_the_gripper_off_the_table(demo_env):
     demo_env.reset(seed=0, render=False)
     down = np.array([0, 0, -1.0, 0, 0, 0, 1.0])
-    for _ in range(40):  # straight down from the start: the fingers hit the table, not a cube
-        _, success = demo_env.step(down, render=False)
-        if demo_env.spoiled:
-            break
-    assert demo_env.spoiled and not success
-    frozen = demo_env.eef_position()
-    results = [demo_env.step(demo_env.expert_action(), render=False)[1] for _ in range(30)]
-    assert not any(results) and np.allclose(demo_env.eef_position(), frozen)  # no second chance
+    for _ in range(40):
+        demo_env.step(down, render=False)
+    assert not demo_env.spoiled and not demo_env.gripper_contact()
+    assert abs(demo_env.eef_position()[2] - demo_env.floor_z) < 0.01  # held at the floor, 5.5 cm above the table
 
 
 def test_the_expert_enters_the_zone_without_touching_anything(demo_env):
@@ -51,7 +63,7 @@ def test_the_expert_enters_the_zone_without_touching_anything(demo_env):
 
 def test_observations_are_policy_safe_and_vision_is_needed(demo_env):
     first = demo_env.reset(seed=4)
-    other = demo_env.reset(seed=6)
+    other = demo_env.reset(seed=6)  # the next scene (seeds 4 and 5 share one)
     assert first.images["agentview"].shape == (64, 64, 3) and first.images["agentview"].dtype == np.uint8
     assert first.state.shape == (8,) and first.state.dtype == np.float32
     assert first.instruction == other.instruction == INSTRUCTIONS["red"]
@@ -76,3 +88,33 @@ def test_listing_is_balanced_and_disjoint_from_demo_seeds():
     assert len({e.episode_id for e in episodes}) == 10
     with pytest.raises(ValueError, match="multiple of 2"):
         list_episodes("demo", first_seed=3)
+
+
+def test_random_start_hides_the_target_from_the_start_state(demo_env):
+    starts = []
+    for seed in range(6):
+        demo_env.reset(seed=seed, render=False)
+        starts.append(demo_env.eef_position())
+        assert not demo_env.gripper_contact()
+    starts = np.stack(starts)
+    assert starts[:, :2].std(axis=0).min() > 0.05  # the gripper starts somewhere else above the table each time
+    demo_env.reset(seed=3, render=False)
+    np.testing.assert_allclose(demo_env.eef_position(), starts[3])  # ... the same for the same seed
+    demo_env.random_start = False
+    homes = []
+    for seed in range(2):
+        demo_env.reset(seed=seed, render=False)
+        homes.append(demo_env.eef_position()[:2])
+    demo_env.random_start = True
+    assert np.abs(homes[0] - homes[1]).max() < 0.05  # robosuite's home pose (joint noise only)
+
+
+def test_paired_seeds_share_a_scene_with_both_targets(demo_env):
+    demo_env.reset(seed=8, render=False)
+    red_scene = (demo_env.target, demo_env.cube_position("red"), demo_env.cube_position("green"))
+    demo_env.reset(seed=9, render=False)
+    assert (red_scene[0], demo_env.target) == ("red", "green")
+    np.testing.assert_allclose(demo_env.cube_position("red")[:2], red_scene[1][:2], atol=1e-3)
+    np.testing.assert_allclose(demo_env.cube_position("green")[:2], red_scene[2][:2], atol=1e-3)
+    demo_env.reset(seed=10, render=False)
+    assert np.abs(demo_env.cube_position("red")[:2] - red_scene[1][:2]).max() > 1e-3

@@ -40,3 +40,39 @@ def test_cli_with_the_wrist_view(tmp_path):
     with h5py.File(tmp_path / "reach_the_green_cube_demo.hdf5") as handle:
         obs = handle["data/demo_0/obs"]
         assert obs["eye_in_hand_rgb"].shape[1:] == (32, 32, 3) and obs["agentview_rgb"].shape[1:] == (32, 32, 3)
+
+
+class _Recorder:
+    """Wraps a DemoEnv and keeps the actions it was stepped with."""
+
+    def __init__(self, env):
+        self.env, self.executed = env, []
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def step(self, action, render=True):
+        self.executed.append(np.asarray(action).copy())
+        return self.env.step(action, render=render)
+
+
+def test_noise_perturbs_execution_but_labels_stay_the_experts():
+    from data_prep.demo_gen import _worker_env, record_demo
+
+    env = _worker_env(("agentview",), 16, 80, False)  # this process's cached simulator (one GL context)
+    clean = record_demo(env, seed=2)
+    noisy_env = _Recorder(env)
+    noisy = record_demo(noisy_env, seed=2, noise=0.3)
+    executed = np.stack(noisy_env.executed)
+    assert clean["success"] and noisy["success"]
+    assert np.abs(executed[:, :3] - noisy["actions"][:, :3]).max() > 0.05  # the executed actions were perturbed
+    assert np.abs(noisy["actions"]).max() <= 1.0 and np.all(executed[:, 6] == noisy["actions"][:, 6])
+    steps = min(len(clean["actions"]), len(noisy["actions"]))
+    assert not np.allclose(clean["ee_states"][:steps], noisy["ee_states"][:steps])  # other states visited
+    # the label at each visited state is the clean expert's: replaying the executed actions reproduces them
+    env.reset(seed=2, render=False)
+    relabel = []
+    for action in executed:
+        relabel.append(env.expert_action())
+        env.step(action, render=False)
+    np.testing.assert_allclose(np.stack(relabel), noisy["actions"], atol=1e-9)

@@ -1,16 +1,22 @@
 """The demo task of the embedded default: "reach the red cube" / "reach the green cube" on a CPU.
 
 A Panda on a table (robosuite 1.4's ``Stack`` scene: a red 4 cm and a green 5 cm cube).  Each scene puts
-the two cubes in two different cells of a 3 x 4 grid (10 cm apart, +/-1.5 cm jitter, random yaw).  The
-instruction names the target, so a policy needs language (which cube) and vision (which cell); the blind
-control (``blind=True``: black images) can only guess a cell (1 in 12).  A grid rather than a continuous
-range keeps the visual localization learnable from ~100 demonstrations by a small model on a CPU.
+each cube in one of the six cells of its own half of a 3 x 4 grid (10 cm apart, +/-1.5 cm jitter, random
+yaw; the red cube on the -y half, the green one on the +y half) and the gripper at a random point above the
+table (``START_X``/``START_Y``, reached by unrendered controller steps at reset), so that neither the start
+state nor the direction the gripper has been moving tells where the target is.  The instruction names the
+target, so a policy needs language (which cube, hence which half) and vision (which of its six cells); the
+blind control (``blind=True``: black images) can only guess a cell.  The halves make language useful on its
+own, a first-order signal a small model picks up early; with both cubes anywhere the instruction only helps
+once vision already works, which a CPU-sized run did not reach (0/16 after 3,000 steps).  Seeds ``2k`` and
+``2k + 1`` share one scene with the two targets: the same picture asks for two different motions.
 Success, read from the simulator: the gripper's tip enters the target's zone (within ``ZONE_RADIUS_M`` of
 its centre horizontally, at most ``ZONE_HEIGHT_M`` above its top face) before the gripper has touched
 anything.  A contact first (table, either cube: the fingers reach 6 cm sideways) fails the episode and the
 simulator freezes until the step limit, so wandering over the table until something is hit does not count.
-The expert moves above the target at its start height, then descends: 15-40 steps at 20 Hz; the limit
-is 60.
+The expert moves towards the target at the start height and descends once within ``DESCENT_RADIUS_M``
+(a cone): 10-35 steps at 20 Hz; the limit is 80.  ``data_prep.demo_gen --noise`` perturbs the executed
+actions while recording the expert's clean ones (DART-style), so the demonstrations include recoveries.
 
 Like LIBERO: 7-d OSC_POSE delta actions (the expert keeps the gripper closed, +1; rotation deltas 0),
 8-d state = eef position (3) + axis-angle (3) + gripper qpos (2).  One 64 px view by default
@@ -19,7 +25,7 @@ are upright (the GL render flipped vertically) in the observation and in the gen
 Rendering skips reflections (llvmpipe renders them with an extra pass: 45 -> 19 ms per 64 px frame).
 
 The episode's target is ``TARGETS[seed % 2]``: the listing gives each task its own seeds, disjoint from
-the demonstration seeds (``EVAL_SEED_OFFSET``).
+the demonstration seeds (``EVAL_SEED_OFFSET``), and episode i of each task shares its scene.
 """
 
 from __future__ import annotations
@@ -36,12 +42,19 @@ INSTRUCTIONS = {"red": "reach the red cube", "green": "reach the green cube"}
 EVAL_SEED_OFFSET = 1_000_000
 CAMERA_POSE = {"pos": (0.40, 0.0, 1.30), "look_at": (0.0, 0.0, 0.83), "fovy": 45.0}
 GRID_X, GRID_Y = (-0.10, 0.0, 0.10), (-0.15, -0.05, 0.05, 0.15)  # cube cells, relative to the table centre
+CELLS = {"red": [(x, y) for x in GRID_X for y in GRID_Y if y < 0],  # each cube's own half of the grid
+         "green": [(x, y) for x in GRID_X for y in GRID_Y if y > 0]}
 JITTER_M = 0.015
 TABLE_TOP_Z = 0.8
 DEMO_CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}  # view name -> robosuite camera
 ZONE_RADIUS_M = 0.05  # success zone: horizontal distance of the gripper tip from the target centre
 ZONE_HEIGHT_M = 0.03  # ... and height of the tip above the target's top face
 GAIN = 1.0 / 0.02  # expert: full action when 2 cm or more from the goal
+START_X, START_Y = (-0.15, 0.15), (-0.20, 0.20)  # random gripper start above the table (relative to its centre)
+START_STEPS = 30  # unrendered controller steps that bring the gripper to its start
+DESCENT_RADIUS_M = 0.06  # expert: starts descending this far (horizontally) from the target
+HOVER_M = 0.01  # expert: final height of the tip above the target's top face
+FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the taller cube)
 
 
 def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -84,17 +97,21 @@ class DemoEnv(SimEnv):
         exec_steps: actions executed per predicted chunk.
         past_offset: env steps between the past and current frame of a request.
         blind: return black images (the blind control); nothing is rendered.
+        random_start: start the gripper at a random point above the table (False: robosuite's home pose).
+        floor: a workspace floor ``FLOOR_M`` above the table (z actions that would go below are raised).
     """
 
-    def __init__(self, cameras: Sequence[str] = ("agentview",), image_size: int = 64, max_steps: int = 60,
-                 exec_steps: int = 8, past_offset: int = 4, blind: bool = False) -> None:
+    def __init__(self, cameras: Sequence[str] = ("agentview",), image_size: int = 64, max_steps: int = 80,
+                 exec_steps: int = 8, past_offset: int = 4, blind: bool = False, random_start: bool = True,
+                 floor: bool = True) -> None:
         unknown = set(cameras) - set(DEMO_CAMERAS)
         if unknown or not cameras:
             raise ValueError(f"demo views {list(cameras)}: expected a non-empty subset of {list(DEMO_CAMERAS)}")
         self.spec = EnvSpec(cameras=tuple(cameras), image_size=image_size, model_size=image_size, state_dim=8,
                             action_dim=7, max_steps=max_steps, exec_steps=exec_steps, past_offset=past_offset,
                             binarize_gripper=True, gripper_index=-1, fps=20)
-        self.blind = blind
+        self.blind, self.random_start = blind, random_start
+        self.floor_z = TABLE_TOP_Z + FLOOR_M if floor else None
         self._env = _make_scene(self.spec.fps)
         self.target = TARGETS[0]
         self.spoiled = False  # the gripper touched something before reaching the target's zone
@@ -115,10 +132,10 @@ class DemoEnv(SimEnv):
         return np.asarray(self._env._eef_xpos, dtype=np.float64).copy()
 
     def _place_cubes(self, rng: np.random.Generator) -> None:
-        cells = [(x, y) for x in GRID_X for y in GRID_Y]
-        for colour, cell in zip(TARGETS, rng.choice(len(cells), size=len(TARGETS), replace=False)):
+        for colour in TARGETS:
+            cells = CELLS[colour]
             cube, yaw = self._cube(colour), rng.uniform(0.0, 2 * np.pi)
-            xy = np.asarray(cells[cell]) + rng.uniform(-JITTER_M, JITTER_M, size=2)
+            xy = np.asarray(cells[rng.integers(len(cells))]) + rng.uniform(-JITTER_M, JITTER_M, size=2)
             pose = [*xy, TABLE_TOP_Z + float(cube.size[2]), np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
             self.sim.data.set_joint_qpos(cube.joints[0], np.asarray(pose))
             self.sim.data.set_joint_qvel(cube.joints[0], np.zeros(6))
@@ -139,13 +156,14 @@ class DemoEnv(SimEnv):
                     or self.touching("green"))
 
     def expert_action(self) -> np.ndarray:
-        """Scripted expert (reads privileged state): move above the target at the start height, then descend
-        onto it, so demonstrations only ever go down where the target is."""
+        """Scripted expert (reads privileged state): move towards the target at the start height and descend
+        as it gets closer (a cone: the start height from ``DESCENT_RADIUS_M`` away, just above the top within
+        1 cm), so demonstrations only ever go low near the target and actions vary smoothly with the state."""
         cube, eef = self.cube_position(self.target), self.eef_position()
-        if np.linalg.norm(cube[:2] - eef[:2]) > 0.01:
-            goal = np.array([cube[0], cube[1], self._travel_z])
-        else:
-            goal = np.array([cube[0], cube[1], cube[2] - 0.02])
+        top = cube[2] + float(self._cube(self.target).size[2])
+        distance = float(np.linalg.norm(cube[:2] - eef[:2]))
+        height = np.clip((distance - 0.01) / DESCENT_RADIUS_M, 0.0, 1.0) * (self._travel_z - top - HOVER_M)
+        goal = np.array([cube[0], cube[1], top + HOVER_M + height])
         action = np.zeros(7)
         action[:3] = np.clip((goal - eef) * GAIN, -1.0, 1.0)
         action[6] = 1.0
@@ -177,7 +195,7 @@ class DemoEnv(SimEnv):
         seed = 0 if seed is None else int(seed)
         np.random.seed(seed)  # robosuite's initial joint noise draws from numpy's global generator
         self._env.reset()
-        self._place_cubes(np.random.default_rng(seed))
+        self._place_cubes(np.random.default_rng(seed // len(TARGETS)))  # seeds 2k, 2k + 1: one scene, both targets
         import mujoco
 
         context = self.sim._render_context_offscreen
@@ -185,13 +203,28 @@ class DemoEnv(SimEnv):
         self.target = TARGETS[seed % len(TARGETS)]
         self.spoiled, self._last = False, None
         self._travel_z = float(self.eef_position()[2])
+        if self.random_start:
+            self._move_to_start(np.random.default_rng((seed, 1)))
         return self.observation() if render else None
+
+    def _move_to_start(self, rng: np.random.Generator) -> None:
+        """Drives the gripper (unrendered) to a random point at the start height, so that neither the start
+        state nor the direction the gripper has been moving tells where the target is: only vision does."""
+        goal = np.array([rng.uniform(*START_X), rng.uniform(*START_Y), self._travel_z])
+        action = np.zeros(7)
+        action[6] = 1.0
+        for _ in range(START_STEPS):
+            action[:3] = np.clip((goal - self.eef_position()) * GAIN, -1.0, 1.0)
+            self._env.step(action)
 
     def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation | None, bool]:
         if self.spoiled:  # the episode has failed: keep the last frame, skip the physics
             self._last = self._last or self.observation()
             return (self._last if render else None), False
-        self._env.step(np.asarray(action, dtype=np.float64))
+        action = np.asarray(action, dtype=np.float64).copy()
+        if self.floor_z is not None:  # workspace floor: the controller never drives the tip below it
+            action[2] = max(action[2], (self.floor_z - self.eef_position()[2]) * GAIN)
+        self._env.step(action)
         success = self.in_zone(self.target)
         self.spoiled = not success and self.gripper_contact()
         return (self.observation() if render else None), success
