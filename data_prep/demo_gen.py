@@ -142,6 +142,8 @@ def generate_demos(
     """
     if episodes < 1 or workers < 1:
         raise ValueError(f"episodes and workers must be >= 1, got episodes={episodes}, workers={workers}")
+    if noise < 0:
+        raise ValueError(f"noise={noise}: expected >= 0 (std of the executed-action perturbation)")
     for camera in cameras:
         if camera not in CAMERA_KEYS:
             raise ValueError(f"unknown demo camera {camera!r}; expected some of {list(CAMERA_KEYS)}")
@@ -153,8 +155,6 @@ def generate_demos(
     os.environ.setdefault("MUJOCO_GL", select_gl_backend(sys.executable))
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     seeds = list(range(seed, seed + episodes))
-    if noise < 0:
-        raise ValueError(f"noise={noise}: expected >= 0 (std of the executed-action perturbation)")
     jobs = [(seeds[i::workers], tuple(cameras), image_size, max_steps, blind, noise) for i in range(min(workers, episodes))]
     if len(jobs) == 1:
         results = _run_seeds(jobs[0])

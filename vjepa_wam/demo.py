@@ -10,7 +10,7 @@
 Every stage is skipped when its output exists (re-running resumes).  ``--blind`` trains and evaluates the same recipe
 with every visual latent zeroed (``make demo-blind``; results in ``results/demo_blind``).
 
-    python -m vjepa_wam.demo [--blind] [--episodes 500] [--max-steps 1500] [--eval-episodes 12] [--out results/demo]
+    python -m vjepa_wam.demo [--blind] [--episodes 500] [--max-steps 2000] [--eval-episodes 12] [--out results/demo]
 """
 
 from __future__ import annotations

@@ -8,12 +8,13 @@ state nor the direction the gripper has been moving tells where the target is.  
 target, so a policy needs language (which cube, hence which half) and vision (which of its six cells); the
 blind control (``blind=True``: black images) can only guess a cell.  The halves make language useful on its
 own, a first-order signal a small model picks up early; with both cubes anywhere the instruction only helps
-once vision already works, which a CPU-sized run did not reach (0/16 after 3,000 steps).  Seeds ``2k`` and
+once vision already works, which a CPU-sized run did not reach (0-2 of 16 after 1,500-3,000 steps).  Seeds ``2k`` and
 ``2k + 1`` share one scene with the two targets: the same picture asks for two different motions.
 Success, read from the simulator: the gripper's tip enters the target's zone (within ``ZONE_RADIUS_M`` of
 its centre horizontally, at most ``ZONE_HEIGHT_M`` above its top face) before the gripper has touched
 anything.  A contact first (table, either cube: the fingers reach 6 cm sideways) fails the episode and the
-simulator freezes until the step limit, so wandering over the table until something is hit does not count.
+simulator freezes until the step limit, so wandering over the table until something is hit does not count
+(with the default workspace floor, ``FLOOR_M`` above the table, only the cubes can be hit).
 The expert moves towards the target at the start height and descends once within ``DESCENT_RADIUS_M``
 (a cone): 10-35 steps at 20 Hz; the limit is 80.  ``data_prep.demo_gen --noise`` perturbs the executed
 actions while recording the expert's clean ones (DART-style), so the demonstrations include recoveries.
