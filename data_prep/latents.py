@@ -185,7 +185,7 @@ def write_latents(
     enc = build_encoder(encoder, weights=weights, device=dev, **overrides)
     identity = enc.identity()
     out = lc.latent_dir(root, encoder, identity["key"], precision)
-    (out / "shards").mkdir(parents=True, exist_ok=True)
+    _claim_geometry(out, _geometry(spec, views))
     shards = list(enumerate(manifest["shards"]))
     summaries = {i: s for i, _ in shards if (s := _finished(out, i)) is not None}
     pending = [(i, s) for i, s in shards if i not in summaries]
@@ -214,6 +214,41 @@ def write_latents(
         out / "manifest.json", _manifest(root, identity, precision, spec, views, worker.shapes, summaries, out)
     )
     return out
+
+
+def _geometry(spec: SampleSpec, views: list[str]) -> dict:
+    """What a cache's samples are cut by: a resume with other values would mix two layouts in one directory."""
+    return {
+        "clip_offsets": list(spec.clip_offsets),
+        "context_frames": spec.context_frames,
+        "chunk": spec.chunk,
+        "decision_stride": spec.decision_stride,
+        "action_stride": spec.action_stride,
+        "views": list(views),
+    }
+
+
+def _claim_geometry(out: Path, geometry: dict) -> None:
+    """Records ``geometry`` in ``out/geometry.json`` before the first shard is written, and refuses to resume a cache
+    written with another one (its shards are kept as they are: finished shards are never re-encoded in place)."""
+    recorded = out / "geometry.json"
+    stored = None
+    if recorded.is_file():
+        stored = json.loads(recorded.read_text())
+    elif (out / "manifest.json").is_file():  # a cache written before geometry.json existed
+        manifest = json.loads((out / "manifest.json").read_text())
+        stored = {**manifest["spec"], "views": manifest["views"]}
+    if stored is not None and stored != geometry:
+        changed = "; ".join(
+            f"{k}: cached {stored.get(k)} vs requested {v}" for k, v in geometry.items() if stored.get(k) != v
+        )
+        raise ValueError(
+            f"latent cache {out} holds samples of another geometry ({changed}): pass the cached "
+            "options, or delete that directory to encode the dataset again"
+        )
+    (out / "shards").mkdir(parents=True, exist_ok=True)
+    if not recorded.is_file():
+        write_json_atomic(recorded, geometry)
 
 
 def _manifest(

@@ -91,6 +91,21 @@ def test_latents_manifest_resume_and_precisions(root):
     for sid in reference:
         torch.testing.assert_close(resumed[sid], reference[sid], rtol=1e-2, atol=1e-2)
 
+    # a resume with another sample geometry is refused and leaves the cache as it was
+    before = (directory / "manifest.json").read_bytes()
+    for other in (
+        SampleSpec(chunk=4, decision_stride=3, clip_offsets=(-4, 0, 4, 8)),
+        SampleSpec(chunk=8, decision_stride=3),
+    ):
+        with pytest.raises(ValueError, match=r"another geometry .*(clip_offsets|chunk): cached"):
+            write_latents(root, "vjepa2_1_tiny", device="cpu", spec=other)
+    with pytest.raises(ValueError, match=r"views: cached \['agentview', 'wrist'\] vs requested \['agentview'\]"):
+        write_latents(root, "vjepa2_1_tiny", device="cpu", spec=spec, views=["agentview"])
+    assert (directory / "manifest.json").read_bytes() == before and kept.stat().st_mtime_ns == mtime
+    (directory / "geometry.json").unlink()  # a cache from before geometry.json: its manifest is checked instead
+    with pytest.raises(ValueError, match="another geometry"):
+        write_latents(root, "vjepa2_1_tiny", device="cpu", spec=SampleSpec(chunk=8, decision_stride=3))
+
     sizes = {"bf16": manifest["bytes_per_sample"]}
     for precision, tol in (("fp16", 1e-2), ("fp8", 0.15)):  # against the bf16 reference
         d = write_latents(root, "vjepa2_1_tiny", precision=precision, device="cpu", spec=spec)
