@@ -73,7 +73,9 @@ class WAMPolicy:
             cams = list(r.frames)
             names = views if all(v in r.frames for v in views) else cams
             if len(names) != len(views):
-                raise ValueError(f"request of episode {r.episode_id} has cameras {cams}, the model expects views {views}")
+                raise ValueError(
+                    f"request of episode {r.episode_id} has cameras {cams}, the model expects views {views}"
+                )
             clips.append(np.stack([r.frames[n] for n in names]))  # (V, 2, H, W, 3)
         video = torch.from_numpy(np.stack(clips)).permute(0, 1, 2, 5, 3, 4)
         return video.contiguous().to(self.device)
@@ -94,3 +96,49 @@ class WAMPolicy:
         actions = module.model.predict_actions(context, text, text_mask, state, steps=module.hparams.euler_steps)
         actions = self.normalizer.denormalize_actions(actions.float().cpu())
         return [a.numpy() for a in actions]
+
+
+class TemporalEnsemble:
+    """Temporal ensembling of overlapping action chunks (ACT, Zhao et al. 2023) around any ``Policy``.
+
+    Each episode asks for a chunk every ``exec_steps`` executed actions, so the chunks of its last few requests
+    all predict the steps about to run.  The returned chunk's first ``exec_steps`` rows are the weighted mean of
+    every stored prediction for that step, weights ``exp(-decay * i)`` with ``i = 0`` the oldest (ACT's
+    convention: older plans count more, which damps a plan that flips between two targets); later rows are the
+    newest chunk's.  Replanning frequency and cost are unchanged.  History is kept per ``episode_id``.
+
+    Args:
+        policy: the wrapped policy (returns (K, A) raw chunks).
+        exec_steps: actions the simulator executes per request (the suite's ``exec_steps``).
+        decay: the weight decay per newer chunk (0: a plain mean).
+    """
+
+    def __init__(self, policy, exec_steps: int, decay: float = 0.1) -> None:
+        if exec_steps < 1 or decay < 0:
+            raise ValueError(f"TemporalEnsemble: exec_steps must be >= 1 and decay >= 0 (got {exec_steps}, {decay})")
+        self.policy, self.exec_steps, self.decay = policy, int(exec_steps), float(decay)
+        self._history: dict[str, list[tuple[int, np.ndarray]]] = {}  # episode -> (steps since issued, chunk)
+
+    def act(self, requests) -> list[np.ndarray]:
+        chunks = self.policy.act(requests)
+        out = []
+        for request, chunk in zip(requests, chunks, strict=True):
+            if len(chunk) < self.exec_steps:
+                raise ValueError(
+                    f"episode {request.episode_id}: a chunk of {len(chunk)} actions for exec_steps {self.exec_steps}"
+                )
+            older = self._history.get(request.episode_id, [])
+            history = [(age + self.exec_steps, c) for age, c in older if age + self.exec_steps < len(c)]
+            history.append((0, chunk))  # oldest first
+            self._history[request.episode_id] = history
+            blended = np.array(chunk, copy=True)
+            for j in range(self.exec_steps):
+                predictions = np.stack([c[age + j] for age, c in history if age + j < len(c)])
+                weights = np.exp(-self.decay * np.arange(len(predictions)))
+                blended[j] = weights @ predictions / weights.sum()
+            out.append(blended)
+        return out
+
+    def forget(self, episode_id: str) -> None:
+        """Drops an episode's history (a finished episode)."""
+        self._history.pop(episode_id, None)

@@ -82,6 +82,8 @@ class RolloutEvaluation(L.Callback):
         timeout_s: seconds a worker may take to answer one message before its episode fails.
         python: interpreter for the workers (None: the trainer's).
         suite_kwargs: options of the suite's episode listing (e.g. LIBERO-Plus ``categories``, demo ``first_seed``).
+        temporal_ensemble: ACT-style temporal ensembling of overlapping chunks with this weight decay
+            (``vjepa_wam.policy.TemporalEnsemble``; needs ``env_kwargs.exec_steps``); None: the newest chunk only.
     """
 
     def __init__(
@@ -97,6 +99,7 @@ class RolloutEvaluation(L.Callback):
         timeout_s: float = 600.0,
         python: str | None = None,
         suite_kwargs: dict[str, Any] | None = None,
+        temporal_ensemble: float | None = None,
     ) -> None:
         for name, value in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
             if value is not None and value < 1:
@@ -106,6 +109,9 @@ class RolloutEvaluation(L.Callback):
         self.every_n_epochs, self.every_n_steps = every_n_epochs, every_n_steps
         self.num_workers, self.video_episodes, self.timeout_s = num_workers, video_episodes, timeout_s
         self.python, self.suite_kwargs = python, dict(suite_kwargs or {})
+        if temporal_ensemble is not None and "exec_steps" not in self.env_kwargs:
+            raise ValueError("RolloutEvaluation.temporal_ensemble needs env_kwargs.exec_steps (actions per request)")
+        self.temporal_ensemble = temporal_ensemble
         self.last_summary: EvalSummary | None = None
         self._last_step = -1
 
@@ -152,16 +158,38 @@ class RolloutEvaluation(L.Callback):
         pl_module.eval()
         try:
             with torch.no_grad():
-                summary = run_evaluation(self.suite, self.env_kwargs, episodes, pl_module.rollout_policy(),
-                                         num_workers=self.num_workers, out_jsonl=out_dir / "episodes.jsonl",
-                                         timeout_s=self.timeout_s, python=self.python,
-                                         video_episodes=self.video_episodes)
+                summary = run_evaluation(
+                    self.suite,
+                    self.env_kwargs,
+                    episodes,
+                    self.policy(pl_module),
+                    num_workers=self.num_workers,
+                    out_jsonl=out_dir / "episodes.jsonl",
+                    timeout_s=self.timeout_s,
+                    python=self.python,
+                    video_episodes=self.video_episodes,
+                )
         finally:
             pl_module.train(was_training)
-        results = {"suite": self.suite, "global_step": trainer.global_step, "epoch": trainer.current_epoch,
-                   "seconds": summary.seconds, "success_rate": summary.success_rate, "tables": summary.tables}
+        results = {
+            "suite": self.suite,
+            "global_step": trainer.global_step,
+            "epoch": trainer.current_epoch,
+            "seconds": summary.seconds,
+            "success_rate": summary.success_rate,
+            "tables": summary.tables,
+        }
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
         return summary
+
+    def policy(self, pl_module: L.LightningModule):
+        """The module's rollout policy, temporally ensembled when ``temporal_ensemble`` is set."""
+        policy = pl_module.rollout_policy()
+        if self.temporal_ensemble is None:
+            return policy
+        from vjepa_wam.policy import TemporalEnsemble
+
+        return TemporalEnsemble(policy, self.env_kwargs["exec_steps"], self.temporal_ensemble)
 
     def _log_videos(self, trainer: L.Trainer, summary: EvalSummary) -> None:
         for logger in trainer.loggers:
@@ -169,6 +197,7 @@ class RolloutEvaluation(L.Callback):
             if not hasattr(writer, "_get_file_writer"):
                 continue  # not a TensorBoard SummaryWriter
             for episode_id, frames in summary.videos.items():
-                writer._get_file_writer().add_summary(gif_summary(_tag(f"rollout/video/{episode_id}"), frames),
-                                                      trainer.global_step)
+                writer._get_file_writer().add_summary(
+                    gif_summary(_tag(f"rollout/video/{episode_id}"), frames), trainer.global_step
+                )
             writer.flush()
