@@ -138,7 +138,3 @@ class TemporalEnsemble:
                 blended[j] = weights @ predictions / weights.sum()
             out.append(blended)
         return out
-
-    def forget(self, episode_id: str) -> None:
-        """Drops an episode's history (a finished episode)."""
-        self._history.pop(episode_id, None)

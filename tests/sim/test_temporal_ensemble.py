@@ -50,8 +50,6 @@ def test_episodes_keep_separate_histories_and_old_chunks_expire():
     np.testing.assert_allclose(a[:2], 1.5)  # mean of episode a's two plans, never b's
     (a,) = policy.act([request("a")])
     np.testing.assert_allclose(a[:2], 3.0)  # the first chunk (4 steps) no longer covers steps 4-5
-    policy.forget("a")
-    assert "a" not in policy._history
 
 
 def test_bad_settings_are_refused():
