@@ -7,7 +7,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 2000
+  max_steps: 1700
   gradient_clip_val: 1.0
   log_every_n_steps: 25
   enable_progress_bar: false

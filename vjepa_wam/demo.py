@@ -10,7 +10,7 @@
 Every stage is skipped when its output exists (re-running resumes).  ``--blind`` trains and evaluates the same recipe
 with every visual latent zeroed (``make demo-blind``; results in ``results/demo_blind``).
 
-    python -m vjepa_wam.demo [--blind] [--episodes 500] [--max-steps 2000] [--eval-episodes 12] [--out results/demo]
+    python -m vjepa_wam.demo [--blind] [--episodes 450] [--max-steps 1700] [--eval-episodes 12] [--out results/demo]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 ENCODER, TEXT_ENCODER = "vjepa2_1_tiny", "minilm_l6"
 CLIP_OFFSETS, CHUNK = ("-4", "0", "4", "8", "12", "16"), "16"
-EPISODES = 500  # expert demonstrations: 250 scenes, each with both instructions
+EPISODES = 450  # expert demonstrations: 225 scenes, each with both instructions
 EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)
 
 

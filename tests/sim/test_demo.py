@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from vjepa_wam.sim import list_episodes
-from vjepa_wam.sim.demo import EVAL_SEED_OFFSET, INSTRUCTIONS, DemoEnv
+from vjepa_wam.sim.demo import CELL_Y, EVAL_SEED_OFFSET, INSTRUCTIONS, JITTER_M, ROW_X, ZONE_RADIUS_M, DemoEnv
 
 
 @pytest.fixture(scope="module")
@@ -31,24 +31,45 @@ def test_expert_succeeds_on_a_handful_of_seeds(demo_env):
     assert max(steps for _, steps in results) <= 60  # well inside the 80-step limit
 
 
-def test_a_first_contact_elsewhere_fails_the_episode(demo_env):
+def drive_to(env: DemoEnv, goal: np.ndarray, steps: int) -> None:
+    action = np.zeros(7)
+    action[6] = 1.0
+    for _ in range(steps):
+        action[:3] = np.clip((goal - env.eef_position()) * 50.0, -1.0, 1.0)
+        env.step(action, render=False)
+
+
+def test_reaching_down_at_another_cell_fails_the_episode(demo_env):
+    env = demo_env
+    env.reset(seed=0, render=False)
+    cube = env.cube_position(env.target)
+    neighbour = cube + np.array([0.0, 0.13 if cube[1] < 0 else -0.13, 0.0])  # the next cell of the row
+    drive_to(env, np.array([*neighbour[:2], env.eef_position()[2]]), 40)  # over it at the start height
+    assert not env.spoiled
+    drive_to(env, np.array([*neighbour[:2], 0.0]), 20)  # ... and down: below the zone's ceiling, not in the zone
+    assert env.spoiled and not env.gripper_contact()
+    frozen = env.eef_position()
+    results = [env.step(env.expert_action(), render=False)[1] for _ in range(30)]
+    assert not any(results) and np.allclose(env.eef_position(), frozen)  # no second chance: no sweeping
+
+
+def test_a_first_contact_elsewhere_fails_the_episode(demo_env, monkeypatch):
     env, floor = demo_env, demo_env.floor_z
     env.floor_z = None  # without the workspace floor (one simulator per process: a second one shares GL)
-    env.reset(seed=0, render=False)
+    monkeypatch.setattr(env, "reached_elsewhere", lambda: False)  # contacts alone
+    env.reset(seed=1, render=False)
     down = np.array([0, 0, -1.0, 0, 0, 0, 1.0])
     for _ in range(40):  # straight down from the start: the fingers hit the table (or a cube), not the zone first
         _, success = env.step(down, render=False)
         if env.spoiled:
             break
-    assert env.spoiled and not success
-    frozen = env.eef_position()
-    results = [env.step(env.expert_action(), render=False)[1] for _ in range(30)]
-    assert not any(results) and np.allclose(env.eef_position(), frozen)  # no second chance
+    assert env.spoiled and not success and env.gripper_contact()
     env.floor_z = floor
 
 
-def test_the_workspace_floor_keeps_the_gripper_off_the_table(demo_env):
-    demo_env.reset(seed=0, render=False)
+def test_the_workspace_floor_keeps_the_gripper_off_the_table(demo_env, monkeypatch):
+    monkeypatch.setattr(demo_env, "reached_elsewhere", lambda: False)  # the floor alone
+    demo_env.reset(seed=1, render=False)
     down = np.array([0, 0, -1.0, 0, 0, 0, 1.0])
     for _ in range(40):
         demo_env.step(down, render=False)
@@ -97,7 +118,8 @@ def test_random_start_hides_the_target_from_the_start_state(demo_env):
         starts.append(demo_env.eef_position())
         assert not demo_env.gripper_contact()
     starts = np.stack(starts)
-    assert starts[:, :2].std(axis=0).min() > 0.05  # the gripper starts somewhere else above the table each time
+    assert starts[:, :2].std(axis=0).min() > 0.03  # the gripper starts somewhere else above the table each time
+    assert (starts[:, 0] < min(ROW_X.values())).all()  # ... behind both rows (the arm hides no cube)
     demo_env.reset(seed=3, render=False)
     np.testing.assert_allclose(demo_env.eef_position(), starts[3])  # ... the same for the same seed
     demo_env.random_start = False
@@ -118,3 +140,23 @@ def test_paired_seeds_share_a_scene_with_both_targets(demo_env):
     np.testing.assert_allclose(demo_env.cube_position("green")[:2], red_scene[2][:2], atol=1e-3)
     demo_env.reset(seed=10, render=False)
     assert np.abs(demo_env.cube_position("red")[:2] - red_scene[1][:2]).max() > 1e-3
+
+
+def test_each_cube_keeps_its_row_and_visits_every_cell(demo_env):
+    cells = {"red": set(), "green": set()}
+    for seed in range(0, 80, 2):
+        demo_env.reset(seed=seed, render=False)
+        for colour, seen in cells.items():
+            x, y = demo_env.cube_position(colour)[:2]
+            assert abs(x - ROW_X[colour]) <= JITTER_M + 1e-3
+            cell = int(np.argmin(np.abs(np.asarray(CELL_Y) - y)))
+            assert abs(y - CELL_Y[cell]) <= JITTER_M + 1e-3
+            seen.add(cell)
+    assert cells == {"red": {0, 1, 2, 3}, "green": {0, 1, 2, 3}}
+
+
+def test_a_blind_guess_at_the_middle_of_a_row_reaches_no_cell():
+    # the blind control knows the row from the instruction; its blended plan heads for the row's middle
+    middle = float(np.mean(CELL_Y))
+    assert min(abs(y - middle) for y in CELL_Y) - JITTER_M > ZONE_RADIUS_M
+    assert min(np.diff(CELL_Y)) - 2 * JITTER_M > 2 * ZONE_RADIUS_M  # the zones of neighbouring cells never touch

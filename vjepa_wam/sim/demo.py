@@ -1,20 +1,26 @@
 """The demo task of the embedded default: "reach the red cube" / "reach the green cube" on a CPU.
 
-A Panda on a table (robosuite 1.4's ``Stack`` scene: a red 4 cm and a green 5 cm cube).  Each scene puts
-each cube in one of the six cells of its own half of a 3 x 4 grid (10 cm apart, +/-1.5 cm jitter, random
-yaw; the red cube on the -y half, the green one on the +y half) and the gripper at a random point above the
-table (``START_X``/``START_Y``, reached by unrendered controller steps at reset), so that neither the start
-state nor the direction the gripper has been moving tells where the target is.  The instruction names the
-target, so a policy needs language (which cube, hence which half) and vision (which of its six cells); the
-blind control (``blind=True``: black images) can only guess a cell.  The halves make language useful on its
-own, a first-order signal a small model picks up early; with both cubes anywhere the instruction only helps
-once vision already works, which a CPU-sized run did not reach (0-2 of 16 after 1,500-3,000 steps).  Seeds ``2k`` and
-``2k + 1`` share one scene with the two targets: the same picture asks for two different motions.
+A Panda on a table (robosuite 1.4's ``Stack`` scene, its 4 cm red cube resized to the green one's 5 cm).  Each
+cube has its own row across the table (``ROW_X``: the red one farther from the camera, the green one nearer)
+and lies in one of four cells along it (``CELL_Y``: 13 cm apart, +/-1 cm jitter, random yaw).  The gripper
+starts at a random point above the table behind both rows (``START_X``/``START_Y``, reached by unrendered
+controller steps at reset), so that neither the start state nor the direction the gripper has been moving
+tells where the target is, and the arm never hides a cube from the front camera.  The instruction names the
+target, so a policy needs language (which cube, hence which row: a first-order signal a small model picks up
+early) and vision (which of the four cells: across the image, where the front camera resolves it best, 13 cm
+is about 13 px of the 64 px view).  Seeds ``2k`` and ``2k + 1`` share one scene with the two targets: the same
+picture asks for two different motions.
+
 Success, read from the simulator: the gripper's tip enters the target's zone (within ``ZONE_RADIUS_M`` of
-its centre horizontally, at most ``ZONE_HEIGHT_M`` above its top face) before the gripper has touched
-anything.  A contact first (table, either cube: the fingers reach 6 cm sideways) fails the episode and the
-simulator freezes until the step limit, so wandering over the table until something is hit does not count
-(with the default workspace floor, ``FLOOR_M`` above the table, only the cubes can be hit).
+its centre horizontally, at most ``ZONE_HEIGHT_M`` above its top face) before it has reached anywhere else.
+A reach elsewhere fails the episode and freezes the simulator until the step limit: a contact (table, either
+cube: the fingers reach 6 cm sideways) or the tip below the zone's ceiling outside the zone.  So a policy must
+commit to one cell.  The blind control (``blind=True``: black images) can only guess one, and the middle of a
+row, where a blind plan heads, lies 6.5 cm from the nearest cell: outside the zone.  Without the ceiling rule
+a blind control learnt to sweep along the row just above the cubes until it passed over the target (0.67 of
+24, above the seeing policy); with six cells per cube in a 3 x 2 block, 10 cm apart, a blind plan for the
+block's middle reached the middle cells (0.42 against 0.54).  With the default workspace floor, ``FLOOR_M``
+above the table, only the cubes can be hit.
 The expert moves towards the target at the start height and descends once within ``DESCENT_RADIUS_M``
 (a cone): 10-35 steps at 20 Hz; the limit is 80.  ``data_prep.demo_gen --noise`` perturbs the executed
 actions while recording the expert's clean ones (DART-style), so the demonstrations include recoveries.
@@ -41,21 +47,22 @@ from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Observation, SimEnv, quat_x
 TARGETS = ("red", "green")
 INSTRUCTIONS = {"red": "reach the red cube", "green": "reach the green cube"}
 EVAL_SEED_OFFSET = 1_000_000
-CAMERA_POSE = {"pos": (0.40, 0.0, 1.30), "look_at": (0.0, 0.0, 0.83), "fovy": 45.0}
-GRID_X, GRID_Y = (-0.10, 0.0, 0.10), (-0.15, -0.05, 0.05, 0.15)  # cube cells, relative to the table centre
-CELLS = {"red": [(x, y) for x in GRID_X for y in GRID_Y if y < 0],  # each cube's own half of the grid
-         "green": [(x, y) for x in GRID_X for y in GRID_Y if y > 0]}
-JITTER_M = 0.015
+CAMERA_POSE = {"pos": (0.40, 0.0, 1.30), "look_at": (-0.03, 0.0, 0.83), "fovy": 55.0}
+ROW_X = {"red": 0.0, "green": 0.13}  # each cube's row, relative to the table centre (+x: towards the camera)
+CELL_Y = (-0.195, -0.065, 0.065, 0.195)  # the four cells along a row
+CELLS = {colour: [(x, y) for y in CELL_Y] for colour, x in ROW_X.items()}
+JITTER_M = 0.01
 TABLE_TOP_Z = 0.8
 DEMO_CAMERAS = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}  # view name -> robosuite camera
 ZONE_RADIUS_M = 0.05  # success zone: horizontal distance of the gripper tip from the target centre
 ZONE_HEIGHT_M = 0.03  # ... and height of the tip above the target's top face
 GAIN = 1.0 / 0.02  # expert: full action when 2 cm or more from the goal
-START_X, START_Y = (-0.15, 0.15), (-0.20, 0.20)  # random gripper start above the table (relative to its centre)
-START_STEPS = 30  # unrendered controller steps that bring the gripper to its start
+START_X, START_Y = (-0.15, 0.0), (-0.20, 0.20)  # random gripper start above the table, behind both rows
+START_STEPS = 20  # unrendered controller steps that bring the gripper to its start (to within 5 mm)
 DESCENT_RADIUS_M = 0.06  # expert: starts descending this far (horizontally) from the target
 HOVER_M = 0.01  # expert: final height of the tip above the target's top face
-FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the taller cube)
+FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the cubes)
+CUBE_HALF_M = 0.025  # both cubes 5 cm (a 4 cm red cube in the far row was found in a third of the episodes)
 
 
 def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -85,7 +92,20 @@ def _make_scene(control_hz: int) -> Any:
     model.cam_pos[camera] = pos
     model.cam_quat[camera] = _look_at_quat(pos, np.asarray(CAMERA_POSE["look_at"]))
     model.cam_fovy[camera] = CAMERA_POSE["fovy"]
+    for cube in (env.cubeA, env.cubeB):
+        _resize_cube(model, cube, CUBE_HALF_M)
     return env
+
+
+def _resize_cube(model: Any, cube: Any, half: float) -> None:
+    """Sets a robosuite ``BoxObject`` cube's half-size in the compiled model (collision and visual geoms, with
+    their bounding sphere and box, so that collision detection sees the new size) and on the object itself."""
+    for name in [*cube.contact_geoms, *cube.visual_geoms]:
+        geom = model.geom_name2id(name)
+        model.geom_size[geom] = half
+        model.geom_rbound[geom] = half * np.sqrt(3.0)
+        model.geom_aabb[geom, 3:] = half
+    cube.size = [half] * 3
 
 
 class DemoEnv(SimEnv):
@@ -115,7 +135,7 @@ class DemoEnv(SimEnv):
         self.floor_z = TABLE_TOP_Z + FLOOR_M if floor else None
         self._env = _make_scene(self.spec.fps)
         self.target = TARGETS[0]
-        self.spoiled = False  # the gripper touched something before reaching the target's zone
+        self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
         self._last: Observation | None = None
 
     # -- privileged state (expert, success) ------------------------------------------------------------
@@ -149,6 +169,12 @@ class DemoEnv(SimEnv):
         cube, tip = self.cube_position(colour), self.eef_position()
         top = cube[2] + float(self._cube(colour).size[2])
         return bool(np.linalg.norm(tip[:2] - cube[:2]) <= ZONE_RADIUS_M and tip[2] - top <= ZONE_HEIGHT_M)
+
+    def reached_elsewhere(self) -> bool:
+        """The tip is below the target zone's ceiling but outside the zone (a reach at the wrong place)."""
+        cube, tip = self.cube_position(self.target), self.eef_position()
+        top = cube[2] + float(self._cube(self.target).size[2])
+        return bool(tip[2] - top <= ZONE_HEIGHT_M and not self.in_zone(self.target))
 
     def gripper_contact(self) -> bool:
         """The gripper touches the table or a cube."""
@@ -227,7 +253,7 @@ class DemoEnv(SimEnv):
             action[2] = max(action[2], (self.floor_z - self.eef_position()[2]) * GAIN)
         self._env.step(action)
         success = self.in_zone(self.target)
-        self.spoiled = not success and self.gripper_contact()
+        self.spoiled = not success and (self.gripper_contact() or self.reached_elsewhere())
         return (self.observation() if render else None), success
 
     def close(self) -> None:
