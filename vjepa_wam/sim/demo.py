@@ -62,7 +62,7 @@ START_STEPS = 20  # unrendered controller steps that bring the gripper to its st
 DESCENT_RADIUS_M = 0.06  # expert: starts descending this far (horizontally) from the target
 HOVER_M = 0.01  # expert: final height of the tip above the target's top face
 FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the cubes)
-CUBE_HALF_M = 0.025  # both cubes 5 cm (a 4 cm red cube in the far row was found in a third of the episodes)
+CUBE_HALF_M = 0.025  # both cubes 5 cm (the scene's red cube is 4 cm: fewer pixels in the far row)
 
 
 def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
