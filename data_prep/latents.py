@@ -216,16 +216,20 @@ def write_latents(
     return out
 
 
-def _geometry(spec: SampleSpec, views: list[str]) -> dict:
-    """What a cache's samples are cut by: a resume with other values would mix two layouts in one directory."""
+def _spec_json(spec: SampleSpec) -> dict:
+    """The sample spec as the manifest's ``spec`` records it."""
     return {
         "clip_offsets": list(spec.clip_offsets),
         "context_frames": spec.context_frames,
         "chunk": spec.chunk,
         "decision_stride": spec.decision_stride,
         "action_stride": spec.action_stride,
-        "views": list(views),
     }
+
+
+def _geometry(spec: SampleSpec, views: list[str]) -> dict:
+    """What a cache's samples are cut by: a resume with other values would mix two layouts in one directory."""
+    return {**_spec_json(spec), "views": list(views)}
 
 
 def _claim_geometry(out: Path, geometry: dict) -> None:
@@ -269,13 +273,7 @@ def _manifest(
         "format": lc.LATENT_FORMAT,
         "encoder": json.loads(json.dumps(identity)),
         "precision": precision,
-        "spec": {
-            "clip_offsets": list(spec.clip_offsets),
-            "context_frames": spec.context_frames,
-            "chunk": spec.chunk,
-            "decision_stride": spec.decision_stride,
-            "action_stride": spec.action_stride,
-        },
+        "spec": _spec_json(spec),
         "views": views,
         "shapes": shapes,
         "samples": samples,
