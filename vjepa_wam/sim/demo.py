@@ -165,16 +165,20 @@ class DemoEnv(SimEnv):
     def touching(self, colour: str) -> bool:
         return bool(self._env.check_contact(self._env.robots[0].gripper, self._cube(colour)))
 
-    def in_zone(self, colour: str) -> bool:
+    def _tip_offset(self, colour: str) -> tuple[float, float]:
+        """The gripper tip's horizontal distance from a cube's centre and its height above the cube's top face."""
         cube, tip = self.cube_position(colour), self.eef_position()
         top = cube[2] + float(self._cube(colour).size[2])
-        return bool(np.linalg.norm(tip[:2] - cube[:2]) <= ZONE_RADIUS_M and tip[2] - top <= ZONE_HEIGHT_M)
+        return float(np.linalg.norm(tip[:2] - cube[:2])), float(tip[2] - top)
+
+    def in_zone(self, colour: str) -> bool:
+        distance, height = self._tip_offset(colour)
+        return distance <= ZONE_RADIUS_M and height <= ZONE_HEIGHT_M
 
     def reached_elsewhere(self) -> bool:
         """The tip is below the target zone's ceiling but outside the zone (a reach at the wrong place)."""
-        cube, tip = self.cube_position(self.target), self.eef_position()
-        top = cube[2] + float(self._cube(self.target).size[2])
-        return bool(tip[2] - top <= ZONE_HEIGHT_M and not self.in_zone(self.target))
+        distance, height = self._tip_offset(self.target)
+        return height <= ZONE_HEIGHT_M and distance > ZONE_RADIUS_M
 
     def gripper_contact(self) -> bool:
         """The gripper touches the table or a cube."""
