@@ -147,6 +147,7 @@ def generate_demos(
     for camera in cameras:
         if camera not in CAMERA_KEYS:
             raise ValueError(f"unknown demo camera {camera!r}; expected some of {list(CAMERA_KEYS)}")
+    from vjepa_wam.sim.demo import task_layout
     from vjepa_wam.sim.worker import select_gl_backend
 
     start = time.monotonic()
@@ -184,8 +185,12 @@ def generate_demos(
         "files": files,
         "per_instruction": per_instruction,
         "mean_length": float(np.mean([len(d["actions"]) for d in results])),
+        "env_args": env_args,
+        "task": task_layout(),
     }
-    (out / "demo_gen.json").write_text(json.dumps(summary, indent=2) + "\n")
+    tmp = out / "demo_gen.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(out / "demo_gen.json")  # written last and atomically: its presence marks finished demonstrations
     return summary
 
 

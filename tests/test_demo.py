@@ -31,6 +31,24 @@ def test_demo_pipeline_writes_a_valid_eval_json(demo_data, tmp_path):
     assert any(" fit " in s["cmd"] for s in written["steps"]) and any(" validate " in s["cmd"] for s in written["steps"])
 
 
+def test_demonstrations_of_another_task_layout_are_refused(demo_data, tmp_path):
+    from vjepa_wam.sim.demo import task_layout
+
+    recorded = json.loads((demo_data.parent / "raw" / "demo_gen.json").read_text())
+    assert recorded["task"] == task_layout()
+    raw, root = tmp_path / "raw", tmp_path / "data"
+    raw.mkdir()
+    stale = {**recorded, "task": {**recorded["task"], "cell_y": [-0.1, 0.0, 0.1]}}
+    (raw / "demo_gen.json").write_text(json.dumps(stale))
+    with pytest.raises(ValueError, match=r"demo_gen.json.*cell_y: recorded \[-0.1, 0.0, 0.1\]"):
+        demo.prepare_data(root, raw, episodes=6, log=[])
+    old = {k: v for k, v in recorded.items() if k != "task"}
+    (raw / "demo_gen.json").write_text(json.dumps(old))
+    with pytest.raises(ValueError, match="no task layout recorded"):
+        demo.prepare_data(root, raw, episodes=6, log=[])
+    assert json.loads((raw / "demo_gen.json").read_text()) == old and not root.exists()  # nothing touched
+
+
 def test_encoder_sweep_writes_both_tables_and_resumes(demo_data, tmp_path):
     argv = ["encoders", "--encoders", "vjepa2_1_tiny", "dinov2_tiny", "--out", str(tmp_path), "--data", str(demo_data),
             "--max-steps", "2", "--eval-episodes", "1"]

@@ -7,8 +7,10 @@
 4. ``vjepa-wam validate --ckpt_path last.ckpt`` runs the rollout callback; the success rate is printed and written to
    ``results/demo/eval.json`` (``success_rate``, ``episodes``, ``per_instruction``, ``seconds``).
 
-Every stage is skipped when its output exists (re-running resumes).  ``--blind`` trains and evaluates the same recipe
-with every visual latent zeroed (``make demo-blind``; results in ``results/demo_blind``).
+Every stage is skipped when its output exists (re-running resumes); demonstrations recorded under another task
+layout (``vjepa_wam.sim.demo.task_layout`` in ``demo_gen.json``) are refused with an error that names what differs.
+``--blind`` trains and evaluates the same recipe with every visual latent zeroed (``make demo-blind``; results in
+``results/demo_blind``).
 
     python -m vjepa_wam.demo [--blind] [--episodes 450] [--max-steps 1700] [--eval-episodes 12] [--out results/demo]
 """
@@ -50,8 +52,14 @@ def run(cmd: Sequence[str], log: list[dict]) -> None:
 
 def prepare_data(data_root: Path, raw: Path, episodes: int, log: list[dict], encoder: str = ENCODER,
                  image_size: int | None = None) -> None:
-    """Demonstrations -> shards -> stats -> text -> latents of ``encoder`` (each step only when missing)."""
-    if not (raw / "demo_gen.json").is_file():
+    """Demonstrations -> shards -> stats -> text -> latents of ``encoder`` (each step only when missing).
+
+    Demonstrations recorded under another task layout (``vjepa_wam.sim.demo.task_layout``: an older checkout,
+    an edited task) are refused with an error naming what differs: they are never reused silently.
+    """
+    if (raw / "demo_gen.json").is_file():
+        check_task_layout(raw / "demo_gen.json", data_root)
+    else:
         run([sys.executable, "-m", "data_prep.demo_gen", "--out", str(raw), "--episodes", str(episodes),
              "--workers", "2", "--noise", EXPERT_NOISE], log)
     prep = _bin("vjepa-wam-prep")
@@ -66,6 +74,23 @@ def prepare_data(data_root: Path, raw: Path, episodes: int, log: list[dict], enc
     if image_size is not None:
         latents += ["--image-size", str(image_size)]
     run(latents, log)  # resumable: finished latent shards are kept
+
+
+def check_task_layout(summary_path: Path, data_root: Path) -> None:
+    """Raises ValueError when the demonstrations of ``summary_path`` (``demo_gen.json``) are of another layout."""
+    from vjepa_wam.sim.demo import task_layout
+
+    recorded = json.loads(summary_path.read_text()).get("task")
+    current = task_layout()
+    if recorded == current:
+        return
+    if recorded is None:
+        what = "no task layout recorded: written by an older version"
+    else:
+        keys = sorted(k for k in {*recorded, *current} if recorded.get(k) != current.get(k))
+        what = "; ".join(f"{k}: recorded {recorded.get(k)!r}, current {current.get(k)!r}" for k in keys)
+    raise ValueError(f"{summary_path}: the demonstrations there are of another demo task layout ({what}). "
+                     f"Delete {summary_path.parent} and {data_root} to regenerate them.")
 
 
 def train_and_evaluate(data_root: Path, out: Path, log: list[dict], overrides: Sequence[str] = (),
@@ -143,4 +168,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ValueError as exc:  # a bad input (stale demonstrations, a bad flag value): one line, no traceback
+        sys.exit(f"python -m vjepa_wam.demo: error: {exc}")

@@ -20,6 +20,7 @@ import argparse
 import csv
 import io
 import os
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -181,4 +182,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except ValueError as exc:  # a bad input (stale demonstrations, an unknown encoder): one line, no traceback
+        sys.exit(f"python -m vjepa_wam.sweep: error: {exc}")

@@ -8,6 +8,7 @@ import h5py
 import numpy as np
 
 from data_prep.demo_gen import generate_demos, main
+from vjepa_wam.sim.demo import task_layout
 
 
 def test_demos_in_libero_hdf5_layout(tmp_path):
@@ -30,7 +31,9 @@ def test_demos_in_libero_hdf5_layout(tmp_path):
         # the state of step t + 1 moved along the action of step t (observation precedes action)
         moved = demo["obs/ee_states"][1:, :3] - demo["obs/ee_states"][:-1, :3]
         assert (np.sign(moved[:3, :2]) == np.sign(demo["actions"][:3, :2])).mean() > 0.8
-    assert json.loads((tmp_path / "demo_gen.json").read_text())["attempted"] == 4
+    written = json.loads((tmp_path / "demo_gen.json").read_text())
+    assert written["attempted"] == 4 and written["task"] == task_layout() and written["env_args"]["expert_noise"] == 0
+    assert not list(tmp_path.glob("*.tmp*"))
 
 
 def test_cli_with_the_wrist_view(tmp_path):

@@ -37,6 +37,7 @@ the demonstration seeds (``EVAL_SEED_OFFSET``), and episode i of each task share
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from typing import Any
 
@@ -64,6 +65,19 @@ HOVER_M = 0.01  # expert: final height of the tip above the target's top face
 FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the cubes)
 CUBE_HALF_M = 0.025  # both cubes 5 cm (the scene's red cube is 4 cm: fewer pixels in the far row)
 
+
+
+def task_layout() -> dict[str, Any]:
+    """The constants that define the task's scenes, start and expert (JSON types).
+
+    ``data_prep.demo_gen`` records them in ``demo_gen.json``, and ``vjepa_wam.demo`` refuses to reuse
+    demonstrations recorded under another layout (they would train a policy on scenes it is not evaluated on).
+    """
+    layout = {"camera": CAMERA_POSE, "row_x": ROW_X, "cell_y": CELL_Y, "jitter_m": JITTER_M, "cube_half_m": CUBE_HALF_M,
+              "start_x": START_X, "start_y": START_Y, "start_steps": START_STEPS, "zone_radius_m": ZONE_RADIUS_M,
+              "zone_height_m": ZONE_HEIGHT_M, "floor_m": FLOOR_M, "gain": GAIN, "descent_radius_m": DESCENT_RADIUS_M,
+              "hover_m": HOVER_M}
+    return json.loads(json.dumps(layout))  # tuples as lists: equal to what a JSON file reads back
 
 def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
     """MuJoCo camera quaternion (w, x, y, z) looking from ``pos`` at ``target`` with world z up."""
