@@ -66,7 +66,6 @@ FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 
 CUBE_HALF_M = 0.025  # both cubes 5 cm (the scene's red cube is 4 cm: fewer pixels in the far row)
 
 
-
 def task_layout() -> dict[str, Any]:
     """The constants that define the task's scenes, start and expert (JSON types).
 
@@ -78,6 +77,7 @@ def task_layout() -> dict[str, Any]:
               "zone_height_m": ZONE_HEIGHT_M, "floor_m": FLOOR_M, "gain": GAIN, "descent_radius_m": DESCENT_RADIUS_M,
               "hover_m": HOVER_M}
     return json.loads(json.dumps(layout))  # tuples as lists: equal to what a JSON file reads back
+
 
 def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
     """MuJoCo camera quaternion (w, x, y, z) looking from ``pos`` at ``target`` with world z up."""
