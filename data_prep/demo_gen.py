@@ -147,6 +147,7 @@ def generate_demos(
     for camera in cameras:
         if camera not in CAMERA_KEYS:
             raise ValueError(f"unknown demo camera {camera!r}; expected some of {list(CAMERA_KEYS)}")
+    from vjepa_wam.data.shards import write_json_atomic
     from vjepa_wam.sim.demo import task_layout
     from vjepa_wam.sim.worker import select_gl_backend
 
@@ -188,9 +189,7 @@ def generate_demos(
         "env_args": env_args,
         "task": task_layout(),
     }
-    tmp = out / "demo_gen.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    tmp.replace(out / "demo_gen.json")  # written last and atomically: its presence marks finished demonstrations
+    write_json_atomic(out / "demo_gen.json", summary)  # written last: its presence marks finished demonstrations
     return summary
 
 

@@ -27,6 +27,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from vjepa_wam.data.shards import write_json_atomic
+
 REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 ENCODER, TEXT_ENCODER = "vjepa2_1_tiny", "minilm_l6"
@@ -159,9 +161,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     summary = {**eval_json(results, time.monotonic() - start), "blind": args.blind, "steps": log,
                "date": time.strftime("%Y-%m-%d")}
     out.mkdir(parents=True, exist_ok=True)
-    tmp = out / "eval.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2) + "\n")
-    tmp.replace(out / "eval.json")
+    write_json_atomic(out / "eval.json", summary)
     print(f"success_rate {summary['success_rate']:.2f} over {summary['episodes']} episodes "
           f"({summary['per_instruction']}) in {summary['seconds']:.0f} s -> {out / 'eval.json'}")
     return summary
