@@ -23,7 +23,10 @@ def _libero_hdf5(args: argparse.Namespace) -> None:
     from data_prep.shards import write_dataset
 
     source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps)
-    m = write_dataset(source, args.out, shard_size=args.shard_size, skip_bad=args.skip_bad, codec=args.frame_codec)
+    m = write_dataset(
+        source, args.out, shard_size=args.shard_size, skip_bad=args.skip_bad, codec=args.frame_codec,
+        shuffle_seed=args.shuffle_seed,
+    )
     print(
         f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} shards to {args.out}"
     )
@@ -42,7 +45,10 @@ def _lerobot(args: argparse.Namespace) -> None:
         view_names=args.view_names,
         fps_rtol=args.fps_rtol,
     )
-    m = write_dataset(source, args.out, shard_size=args.shard_size, skip_bad=args.skip_bad, codec=args.frame_codec)
+    m = write_dataset(
+        source, args.out, shard_size=args.shard_size, skip_bad=args.skip_bad, codec=args.frame_codec,
+        shuffle_seed=args.shuffle_seed,
+    )
     print(
         f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} shards to {args.out}"
     )
@@ -85,6 +91,11 @@ def _latents(args: argparse.Namespace) -> None:
 def _add_conversion_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="output dataset root (shards/, manifest.json)")
     p.add_argument("--shard-size", type=int, default=16, help="episodes per tar shard (default: 16)")
+    p.add_argument(
+        "--shuffle-seed", type=int, default=None,
+        help="put the episodes into shards in this seed's random order, so that every shard mixes tasks "
+        "(default: the source's order)",
+    )
     p.add_argument(
         "--skip-bad", action="store_true", help="report and skip bad episodes instead of stopping at the first"
     )

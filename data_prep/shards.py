@@ -1,9 +1,12 @@
 """Validated, atomic, resumable writing of episode shards and their manifest.
 
 A converter is an :class:`EpisodeSource`: a deterministic list of lightweight episode references and
-a ``load(ref) -> Episode`` that reads and checks one of them.  Shard ``i`` holds references
-``[i * shard_size, (i + 1) * shard_size)``, so the shard an episode lands in never depends on what
-was written before: an interrupted run re-run skips every shard whose tar and summary both exist and
+a ``load(ref) -> Episode`` that reads and checks one of them.  Sources list their episodes task by task (one
+LIBERO file per task, one demo file per instruction), and a streaming loader's shuffle buffer holds only a
+few shards, so ``shuffle_seed`` can put the references in a seeded random order first, which mixes tasks
+within every shard (``None``, the default, keeps the source's order).  Shard ``i`` holds references
+``[i * shard_size, (i + 1) * shard_size)`` of that order, which ``shards/order.json`` records, so the shard
+an episode lands in never depends on what was written before: an interrupted run re-run skips every shard whose tar and summary both exist and
 rewrites the rest, and the result is byte-identical to an uninterrupted run.  Each shard is written
 to ``<name>.tmp`` and renamed; its summary (``episodes-%06d.json``) is written after it, so a shard
 without a summary is treated as unfinished.  The manifest is assembled from the summaries at the end.
@@ -223,11 +226,47 @@ def build_manifest(source: EpisodeSource, summaries: list[dict], shard_size: int
     }
 
 
+ORDER_FILE = "order.json"
+
+
+def episode_order(count: int, shuffle_seed: int | None) -> list[int]:
+    """Indices of the source's references in shard order: a seeded permutation, or the source order for None."""
+    if shuffle_seed is None:
+        return list(range(count))
+    return [int(i) for i in np.random.default_rng(shuffle_seed).permutation(count)]
+
+
+def _check_order(shard_dir: Path, order: dict) -> None:
+    """Record the episode order of a new dataset; refuse to resume one written in another order."""
+    path = shard_dir / ORDER_FILE
+    if path.is_file():
+        found = json.loads(path.read_text())
+    elif any(shard_dir.glob("episodes-*.json")):  # written before the order was recorded: source order
+        found = {"shuffle_seed": None, "episodes": order["episodes"]}
+    else:
+        write_json_atomic(path, order)
+        return
+    if found != order:
+        raise ValueError(
+            f"{path}: the shards there were written in episode order {found}, this run asks for {order}; "
+            "resuming would mix the two orders (episodes twice or missing). Use the same --shuffle-seed "
+            "(none for the source's order) or write to an empty --out"
+        )
+    if not path.is_file():
+        write_json_atomic(path, order)
+
+
 def write_dataset(
-    source: EpisodeSource, out: str | Path, shard_size: int = 16, skip_bad: bool = False, codec: str = "npy"
+    source: EpisodeSource,
+    out: str | Path,
+    shard_size: int = 16,
+    skip_bad: bool = False,
+    codec: str = "npy",
+    shuffle_seed: int | None = None,
 ) -> dict:
     """Convert every episode of ``source`` into ``<out>/shards/episodes-%06d.tar`` + ``<out>/manifest.json``.
 
+    Episodes go into shards in the source's order, or in the seeded random order of ``shuffle_seed``.
     Resumable: finished shards (tar + summary) are kept as they are.  Returns the manifest.
     """
     if shard_size < 1:
@@ -235,9 +274,11 @@ def write_dataset(
     out = Path(out)
     shard_dir = out / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
-    refs = list(source.refs())
-    if not refs:
+    listed = list(source.refs())
+    if not listed:
         raise ValueError(f"{source.name}: no episodes found in the source")
+    _check_order(shard_dir, {"shuffle_seed": shuffle_seed, "episodes": len(listed)})
+    refs = [listed[i] for i in episode_order(len(listed), shuffle_seed)]
     n_shards = math.ceil(len(refs) / shard_size)
     summaries = []
     with tqdm(total=len(refs), desc=source.name, unit="ep") as bar:
@@ -256,7 +297,7 @@ def write_dataset(
             summaries.append(summary)
     for stale in shard_dir.glob("*.tmp"):
         stale.unlink()
-    manifest = build_manifest(source, summaries, shard_size, codec)
+    manifest = build_manifest(source, summaries, shard_size, codec) | {"shuffle_seed": shuffle_seed}
     if manifest["episodes"] == 0:
         raise ValueError(f"{source.name}: every episode was skipped as bad; see 'skipped' in {shard_dir}/*.json")
     write_json_atomic(out / "manifest.json", manifest)

@@ -16,6 +16,7 @@ def demo_data(tmp_path_factory):
     log: list[dict] = []
     demo.prepare_data(root, root.parent / "raw", episodes=6, log=log)
     assert (root / "manifest.json").is_file() and (root / "stats.json").is_file()
+    assert json.loads((root / "manifest.json").read_text())["shuffle_seed"] is None  # the files' order (README)
     return root
 
 

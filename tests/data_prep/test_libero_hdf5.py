@@ -149,3 +149,27 @@ def test_mp4_frame_codec_round_trip(libero_src, tmp_path):
         reference = f["data/demo_0/obs/agentview_rgb"][()][:, ::-1, ::-1].astype(np.float32)  # stored rotated
     assert ep.frames["agentview"].shape == reference.shape
     assert np.abs(ep.frames["agentview"].astype(np.float32) - reference).mean() < 6.0
+
+
+def test_shards_mix_tasks_in_a_recorded_seeded_order(libero_src, tmp_path):
+    # the source lists its episodes task by task; shards of two must each hold both tasks
+    source_ids = [f"libero_goal__{t}_demo__demo_{i}" for t in ("open_the_drawer", "push_the_plate") for i in (0, 1)]
+    kept = write_dataset(LiberoHDF5Source(libero_src), tmp_path / "kept", shard_size=2, shuffle_seed=None)
+    assert [i for s in kept["shards"] for i in s["episode_ids"]] == source_ids and kept["shuffle_seed"] is None
+    mixed = write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=0)
+    order = [i for s in mixed["shards"] for i in s["episode_ids"]]
+    assert sorted(order) == source_ids and order == [source_ids[i] for i in prep_shards.episode_order(4, 0)]
+    assert all(len({i.split("__")[1] for i in s["episode_ids"]}) == 2 for s in mixed["shards"])
+    assert json.loads((tmp_path / "mixed" / "shards" / "order.json").read_text()) == {"shuffle_seed": 0, "episodes": 4}
+    cli = tmp_path / "cli"
+    assert main(["libero-hdf5", "--src", str(libero_src), "--out", str(cli), "--shard-size", "2", "--shuffle-seed", "0"]) == 0
+    assert [s["episode_ids"] for s in json.loads((cli / "manifest.json").read_text())["shards"]] == [
+        s["episode_ids"] for s in mixed["shards"]
+    ]
+    assert write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=0) == mixed
+    with pytest.raises(ValueError, match=r"order.json: .*'shuffle_seed': 0.*'shuffle_seed': 3"):
+        write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=3)
+    assert write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=0) == mixed
+    (tmp_path / "kept" / "shards" / "order.json").unlink()  # a dataset written before the order was recorded
+    with pytest.raises(ValueError, match="'shuffle_seed': None"):
+        write_dataset(LiberoHDF5Source(libero_src), tmp_path / "kept", shard_size=2, shuffle_seed=0)
