@@ -1,15 +1,16 @@
 """Validated, atomic, resumable writing of episode shards and their manifest.
 
 A converter is an :class:`EpisodeSource`: a deterministic list of lightweight episode references and
-a ``load(ref) -> Episode`` that reads and checks one of them.  Sources list their episodes task by task (one
-LIBERO file per task, one demo file per instruction), and a streaming loader's shuffle buffer holds only a
-few shards, so ``shuffle_seed`` can put the references in a seeded random order first, which mixes tasks
-within every shard (``None``, the default, keeps the source's order).  Shard ``i`` holds references
-``[i * shard_size, (i + 1) * shard_size)`` of that order, which ``shards/order.json`` records, so the shard
-an episode lands in never depends on what was written before: an interrupted run re-run skips every shard whose tar and summary both exist and
-rewrites the rest, and the result is byte-identical to an uninterrupted run.  Each shard is written
-to ``<name>.tmp`` and renamed; its summary (``episodes-%06d.json``) is written after it, so a shard
-without a summary is treated as unfinished.  The manifest is assembled from the summaries at the end.
+a ``load(ref) -> Episode`` that reads and checks one of them.  Sources list their episodes task by task
+(one LIBERO file per task, one demo file per instruction), and a streaming loader's shuffle buffer holds
+only a few shards, so ``shuffle_seed`` can put the references in a seeded random order first, which mixes
+tasks within every shard (``None``, the default, keeps the source's order).  Shard ``i`` holds references
+``[i * shard_size, (i + 1) * shard_size)`` of that order, which ``shards/order.json`` records, so the
+shard an episode lands in never depends on what was written before: an interrupted run re-run skips every
+shard whose tar and summary both exist and rewrites the rest, and the result is byte-identical to an
+uninterrupted run.  Each shard is written to ``<name>.tmp`` and renamed; its summary
+(``episodes-%06d.json``) is written after it, so a shard without a summary is treated as unfinished.  The
+manifest is assembled from the summaries at the end.
 
 Validation raises :class:`EpisodeError` (a ValueError naming file, episode and key); with
 ``skip_bad`` the episode is reported on stderr, recorded under ``skipped`` in the manifest, and left out.
@@ -244,8 +245,7 @@ def _check_order(shard_dir: Path, order: dict) -> None:
     elif any(shard_dir.glob("episodes-*.json")):  # written before the order was recorded: source order
         found = {"shuffle_seed": None, "episodes": order["episodes"]}
     else:
-        write_json_atomic(path, order)
-        return
+        found = order
     if found != order:
         raise ValueError(
             f"{path}: the shards there were written in episode order {found}, this run asks for {order}; "
