@@ -186,7 +186,9 @@ def _consistent(values: list, what: str) -> Any:
     return json.loads(distinct[0]) if distinct else None
 
 
-def build_manifest(source: EpisodeSource, summaries: list[dict], shard_size: int, codec: str) -> dict:
+def build_manifest(
+    source: EpisodeSource, summaries: list[dict], shard_size: int, codec: str, shuffle_seed: int | None = None
+) -> dict:
     eps = [e for s in summaries for e in s["episode_list"]]
     fps = sorted({e["fps"] for e in eps})
     return {
@@ -213,6 +215,7 @@ def build_manifest(source: EpisodeSource, summaries: list[dict], shard_size: int
         "instructions": sorted({s for e in eps for s in e["instructions"]}),
         "frame_codec": codec,
         "shard_size": shard_size,
+        "shuffle_seed": shuffle_seed,
         "shards": [
             {k: s[k] for k in ("path", "sha256", "bytes", "episodes", "frames")}
             | {
@@ -297,7 +300,7 @@ def write_dataset(
             summaries.append(summary)
     for stale in shard_dir.glob("*.tmp"):
         stale.unlink()
-    manifest = build_manifest(source, summaries, shard_size, codec) | {"shuffle_seed": shuffle_seed}
+    manifest = build_manifest(source, summaries, shard_size, codec, shuffle_seed)
     if manifest["episodes"] == 0:
         raise ValueError(f"{source.name}: every episode was skipped as bad; see 'skipped' in {shard_dir}/*.json")
     write_json_atomic(out / "manifest.json", manifest)

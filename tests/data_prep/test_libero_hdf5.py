@@ -162,7 +162,8 @@ def test_shards_mix_tasks_in_a_recorded_seeded_order(libero_src, tmp_path):
     assert all(len({i.split("__")[1] for i in s["episode_ids"]}) == 2 for s in mixed["shards"])
     assert json.loads((tmp_path / "mixed" / "shards" / "order.json").read_text()) == {"shuffle_seed": 0, "episodes": 4}
     cli = tmp_path / "cli"
-    assert main(["libero-hdf5", "--src", str(libero_src), "--out", str(cli), "--shard-size", "2", "--shuffle-seed", "0"]) == 0
+    argv = ["libero-hdf5", "--src", str(libero_src), "--out", str(cli), "--shard-size", "2", "--shuffle-seed", "0"]
+    assert main(argv) == 0
     assert [s["episode_ids"] for s in json.loads((cli / "manifest.json").read_text())["shards"]] == [
         s["episode_ids"] for s in mixed["shards"]
     ]
