@@ -3,16 +3,47 @@
 ``WAMPolicy.act(requests)`` stacks the [past, current] frames of every view of every pending request into one
 uint8 clip (B, V, 2, C, H, W), runs the frozen encoder's context call, the predictor once and the expert's Euler
 steps, and returns denormalized action chunks.  Instruction embeddings are computed once per distinct prompt.
+The flow-matching noise of each chunk comes from its episode's own generator (:class:`EpisodeNoise`), so an
+evaluation is reproducible: the same checkpoint, seed and episodes give the same rollouts whatever the number of
+simulator workers and however their requests were batched.
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 
 import numpy as np
 import torch
+
+
+class EpisodeNoise:
+    """Flow-matching start noise drawn per episode: one generator per ``episode_id``, seeded from ``seed`` and the
+    id (CRC-32, the same in every process), so an episode's k-th chunk gets the same noise in any batch.
+
+    Args:
+        seed: the evaluation's noise seed (another seed re-rolls the policy noise of every episode).
+        shape: the noise of one chunk, (K, A).
+    """
+
+    def __init__(self, seed: int, shape: tuple[int, int]) -> None:
+        self.seed, self.shape = int(seed), tuple(shape)
+        self._generators: dict[str, torch.Generator] = {}
+
+    def episode_seed(self, episode_id: str) -> int:
+        return zlib.crc32(f"{self.seed}:{episode_id}".encode())
+
+    def draw(self, episode_ids: Sequence[str]) -> torch.Tensor:
+        """(B, K, A) noise, row b from episode ``episode_ids[b]``'s generator."""
+        rows = []
+        for episode_id in episode_ids:
+            generator = self._generators.get(episode_id)
+            if generator is None:
+                generator = self._generators[episode_id] = torch.Generator().manual_seed(self.episode_seed(episode_id))
+            rows.append(torch.randn(self.shape, generator=generator))
+        return torch.stack(rows)
 
 
 class WAMPolicy:
@@ -21,9 +52,11 @@ class WAMPolicy:
     Args:
         module: the LightningModule (its model, frozen encoder, text encoder identity, normalizer, views).
         device: where to run; None = the module's device.
+        noise_seed: seed of the per-episode flow noise (:class:`EpisodeNoise`); None draws from torch's global
+            generator (rollouts then differ from run to run).
     """
 
-    def __init__(self, module, device: torch.device | str | None = None) -> None:
+    def __init__(self, module, device: torch.device | str | None = None, noise_seed: int | None = 0) -> None:
         from vjepa_wam.data.normalization import Normalizer
         from vjepa_wam.text import build_text_encoder
 
@@ -37,17 +70,19 @@ class WAMPolicy:
         hp = module.hparams
         self.text_encoder = build_text_encoder(hp.text_encoder, hp.text_encoder_path, device=self.device)
         self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        expert = module.model.expert
+        self.noise = None if noise_seed is None else EpisodeNoise(noise_seed, (expert.chunk, expert.action_dim))
 
     @classmethod
-    def from_module(cls, module) -> WAMPolicy:
-        return cls(module)
+    def from_module(cls, module, noise_seed: int | None = 0) -> WAMPolicy:
+        return cls(module, noise_seed=noise_seed)
 
     @classmethod
-    def from_checkpoint(cls, path: str, device: str = "cpu") -> WAMPolicy:
+    def from_checkpoint(cls, path: str, device: str = "cpu", noise_seed: int | None = 0) -> WAMPolicy:
         from vjepa_wam.modules import WorldActionTraining
 
         module = WorldActionTraining.load_from_checkpoint(path, map_location=device)
-        return cls(module.eval(), device)
+        return cls(module.eval(), device, noise_seed)
 
     def _text(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         missing = [p for p in dict.fromkeys(prompts) if p not in self._text_cache]
@@ -93,7 +128,9 @@ class WAMPolicy:
         context = enc.encode_context(batch["video"], 1).float()
         if module.hparams.blind:
             context = torch.zeros_like(context)
-        actions = module.model.predict_actions(context, text, text_mask, state, steps=module.hparams.euler_steps)
+        noise = None if self.noise is None else self.noise.draw([r.episode_id for r in requests]).to(self.device)
+        actions = module.model.predict_actions(context, text, text_mask, state, steps=module.hparams.euler_steps,
+                                               noise_BKA=noise)
         actions = self.normalizer.denormalize_actions(actions.float().cpu())
         return [a.numpy() for a in actions]
 

@@ -42,8 +42,8 @@ class TinyModule(L.LightningModule):
     def configure_optimizers(self):
         return torch.optim.SGD(self.parameters(), lr=0.1)
 
-    def rollout_policy(self):
-        assert not self.training  # the callback evaluates in eval mode
+    def rollout_policy(self, noise_seed=0):
+        assert not self.training and noise_seed == 0  # the callback evaluates in eval mode
         self.policies.append(DescendPolicy())
         return self.policies[-1]
 

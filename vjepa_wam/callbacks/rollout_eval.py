@@ -1,7 +1,7 @@
 """Closed-loop rollout evaluation as a Lightning callback (the only Lightning-aware file of the sim stack).
 
 At the configured cadence (every N epochs and/or steps, never in the sanity check) and on
-``validate``/``test``, rank 0 asks the LightningModule for ``pl_module.rollout_policy()`` (a
+``validate``/``test``, rank 0 asks the LightningModule for ``pl_module.rollout_policy(noise_seed=...)`` (a
 :class:`vjepa_wam.sim.Policy`), runs :func:`vjepa_wam.sim.run_evaluation` on the suite's episodes, and logs
 ``rollout/success`` (pooled), ``rollout/<suite>/success``, ``rollout/<suite>/<task>/success`` and
 ``rollout/category/<category>/success`` through torchmetrics, a few rollout videos as animated images
@@ -84,6 +84,8 @@ class RolloutEvaluation(L.Callback):
         suite_kwargs: options of the suite's episode listing (e.g. LIBERO-Plus ``categories``, demo ``first_seed``).
         temporal_ensemble: ACT-style temporal ensembling of overlapping chunks with this weight decay
             (``vjepa_wam.policy.TemporalEnsemble``; needs ``env_kwargs.exec_steps``); None: the newest chunk only.
+        noise_seed: seed of the policy's per-episode flow noise (``vjepa_wam.policy.EpisodeNoise``): the same
+            checkpoint gives the same rollouts; another seed re-rolls them.  None: torch's global generator.
     """
 
     def __init__(
@@ -100,6 +102,7 @@ class RolloutEvaluation(L.Callback):
         python: str | None = None,
         suite_kwargs: dict[str, Any] | None = None,
         temporal_ensemble: float | None = None,
+        noise_seed: int | None = 0,
     ) -> None:
         for name, value in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
             if value is not None and value < 1:
@@ -111,7 +114,7 @@ class RolloutEvaluation(L.Callback):
         self.python, self.suite_kwargs = python, dict(suite_kwargs or {})
         if temporal_ensemble is not None and "exec_steps" not in self.env_kwargs:
             raise ValueError("RolloutEvaluation.temporal_ensemble needs env_kwargs.exec_steps (actions per request)")
-        self.temporal_ensemble = temporal_ensemble
+        self.temporal_ensemble, self.noise_seed = temporal_ensemble, noise_seed
         self.last_summary: EvalSummary | None = None
         self._last_step = -1
 
@@ -184,7 +187,7 @@ class RolloutEvaluation(L.Callback):
 
     def policy(self, pl_module: L.LightningModule):
         """The module's rollout policy, temporally ensembled when ``temporal_ensemble`` is set."""
-        policy = pl_module.rollout_policy()
+        policy = pl_module.rollout_policy(noise_seed=self.noise_seed)
         if self.temporal_ensemble is None:
             return policy
         from vjepa_wam.policy import TemporalEnsemble

@@ -134,8 +134,9 @@ class WorldActionTraining(StageModule):
         )
         return {K.SAMPLE_ID: batch.get(K.SAMPLE_ID), K.ACTIONS: actions}
 
-    def rollout_policy(self):
-        """The trainer-side policy for simulator rollouts (``vjepa_wam.policy.WAMPolicy``)."""
+    def rollout_policy(self, noise_seed: int | None = 0):
+        """The trainer-side policy for simulator rollouts (``vjepa_wam.policy.WAMPolicy``; ``noise_seed`` seeds its
+        per-episode flow noise, None: torch's global generator)."""
         from vjepa_wam.policy import WAMPolicy
 
-        return WAMPolicy.from_module(self)
+        return WAMPolicy.from_module(self, noise_seed=noise_seed)
