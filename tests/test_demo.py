@@ -20,16 +20,44 @@ def demo_data(tmp_path_factory):
     return root
 
 
-def test_demo_pipeline_writes_a_valid_eval_json(demo_data, tmp_path):
-    out = tmp_path / "out"
+@pytest.fixture(scope="module")
+def demo_run(demo_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo_run") / "out"
     summary = demo.main(["--data", str(demo_data), "--out", str(out), "--episodes", "6", "--max-steps", "3",
                          "--eval-episodes", "1"])
+    return out, summary
+
+
+def test_demo_pipeline_writes_a_valid_eval_json(demo_run):
+    out, summary = demo_run
     written = json.loads((out / "eval.json").read_text())
     assert written == summary
     assert written["episodes"] == 2 and 0.0 <= written["success_rate"] <= 1.0
     assert set(written["per_instruction"]) == {"reach the red cube", "reach the green cube"}
     assert written["seconds"] > 0 and not written["blind"]
     assert any(" fit " in s["cmd"] for s in written["steps"]) and any(" validate " in s["cmd"] for s in written["steps"])
+
+
+def test_the_trained_policy_draws_the_same_noise_for_an_episode_in_any_batch(demo_run):
+    import numpy as np
+
+    from vjepa_wam.policy import WAMPolicy
+    from vjepa_wam.sim.base import PolicyRequest
+
+    (checkpoint,) = (demo_run[0] / "runs").glob("demo/version_0/checkpoints/last.ckpt")
+    rng = np.random.default_rng(0)
+
+    def request(episode_id: str, instruction: str) -> PolicyRequest:
+        frames = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+        return PolicyRequest({"agentview": frames}, rng.normal(size=8).astype(np.float32), instruction, episode_id)
+
+    a, b = request("demo/red/1000000", "reach the red cube"), request("demo/green/1000001", "reach the green cube")
+    first = WAMPolicy.from_checkpoint(str(checkpoint)).act([a, b])
+    swapped = WAMPolicy.from_checkpoint(str(checkpoint)).act([b, a])
+    np.testing.assert_allclose(first[0], swapped[1], atol=1e-5)
+    np.testing.assert_allclose(first[1], swapped[0], atol=1e-5)
+    (reseeded,) = WAMPolicy.from_checkpoint(str(checkpoint), noise_seed=1).act([a])
+    assert np.abs(reseeded - first[0]).max() > 1e-3  # another noise seed re-rolls the episode
 
 
 def test_demonstrations_of_another_task_layout_are_refused(demo_data, tmp_path):
