@@ -18,11 +18,10 @@ from collections.abc import Sequence
 from vjepa_wam.data.samples import CLIP_OFFSETS_LIBERO, SampleSpec
 
 
-def _libero_hdf5(args: argparse.Namespace) -> None:
-    from data_prep.libero_hdf5 import LiberoHDF5Source
+def _convert(source, args: argparse.Namespace) -> None:
+    """Writes ``source`` with the options of :func:`_add_conversion_args` and reports what was written."""
     from data_prep.shards import write_dataset
 
-    source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps)
     m = write_dataset(
         source, args.out, shard_size=args.shard_size, skip_bad=args.skip_bad, codec=args.frame_codec,
         shuffle_seed=args.shuffle_seed,
@@ -32,9 +31,15 @@ def _libero_hdf5(args: argparse.Namespace) -> None:
     )
 
 
+def _libero_hdf5(args: argparse.Namespace) -> None:
+    from data_prep.libero_hdf5 import LiberoHDF5Source
+
+    source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps)
+    _convert(source, args)
+
+
 def _lerobot(args: argparse.Namespace) -> None:
     from data_prep.lerobot import LeRobotSource
-    from data_prep.shards import write_dataset
 
     source = LeRobotSource(
         args.src,
@@ -45,13 +50,7 @@ def _lerobot(args: argparse.Namespace) -> None:
         view_names=args.view_names,
         fps_rtol=args.fps_rtol,
     )
-    m = write_dataset(
-        source, args.out, shard_size=args.shard_size, skip_bad=args.skip_bad, codec=args.frame_codec,
-        shuffle_seed=args.shuffle_seed,
-    )
-    print(
-        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} shards to {args.out}"
-    )
+    _convert(source, args)
 
 
 def _stats(args: argparse.Namespace) -> None:
