@@ -34,6 +34,15 @@ def test_requests_carry_past_and_current_frames_and_only_needed_frames_render():
     assert act.requests[1].state.dtype == np.float32 and act.requests[1].state[0] == 4
 
 
+def test_a_past_offset_of_whole_chunks_reuses_earlier_decision_frames():
+    env = CountingEnv(max_steps=12, exec_steps=2, past_offset=4)
+    act = Recorder(np.zeros((4, 3)))
+    run_episode(env, EpisodeSpec("e", "count", "a", seed=1), act)
+    pairs = [tuple(int(r.frames["cam"][k, 0, 0, 0]) for k in (0, 1)) for r in act.requests]
+    assert pairs == [(0, 0), (0, 2), (0, 4), (2, 6), (4, 8), (6, 10)]  # t - 4: the decision two chunks back
+    assert env.rendered == [0, 2, 4, 6, 8, 10]  # each frame rendered once, for its own decision
+
+
 def test_success_stops_the_episode_and_settling_uses_the_neutral_action():
     env = CountingEnv(settle_steps=3, success_at=5)
     outcome = run_episode(env, EpisodeSpec("e", "count", "a", seed=2), Recorder(np.full((4, 3), 0.3)))
@@ -69,7 +78,7 @@ def test_video_records_every_stride_frame():
 def test_env_spec_validation():
     with pytest.raises(ValueError, match="past_offset"):
         EnvSpec(cameras=("c",), image_size=8, model_size=8, state_dim=1, action_dim=1, max_steps=4, exec_steps=2,
-                past_offset=3)
+                past_offset=3)  # more than a chunk, not a whole number of chunks
     with pytest.raises(ValueError, match="settle_action"):
         EnvSpec(cameras=("c",), image_size=8, model_size=8, state_dim=1, action_dim=2, max_steps=4, exec_steps=2,
                 past_offset=1, settle_steps=2, settle_action=(0.0,))

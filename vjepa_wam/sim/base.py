@@ -44,7 +44,9 @@ class EnvSpec:
         action_dim: action dims A.
         max_steps: policy steps per episode (settling steps not counted).
         exec_steps: actions executed from each predicted chunk before replanning.
-        past_offset: env steps between the past frame and the current frame of a request.
+        past_offset: env steps between the past frame and the current frame of a request: at most
+            ``exec_steps`` (a frame of the chunk being executed), or a multiple of it (an earlier decision's frame,
+            so replanning can be more frequent than the model's frame stride).
         settle_steps: steps with ``settle_action`` after reset, before the first decision.
         settle_action: the neutral action used while settling (length A), or None when settle_steps is 0.
         binarize_gripper: map the gripper command to -1/+1 by its sign before stepping.
@@ -72,9 +74,11 @@ class EnvSpec:
         if self.exec_steps < 1 or self.max_steps < 1:
             raise ValueError(f"EnvSpec needs exec_steps >= 1 and max_steps >= 1, got {self.exec_steps}, "
                              f"{self.max_steps}")
-        if not 0 <= self.past_offset <= self.exec_steps:
-            # The past frame of the next decision must fall inside the chunk being executed.
-            raise ValueError(f"EnvSpec.past_offset={self.past_offset} must be in [0, exec_steps={self.exec_steps}]")
+        if self.past_offset < 0 or (self.past_offset > self.exec_steps and self.past_offset % self.exec_steps):
+            # The past frame of the next decision falls inside the chunk being executed, or is an earlier
+            # decision's frame (rendered for it and kept).
+            raise ValueError(f"EnvSpec.past_offset={self.past_offset} must be in [0, exec_steps={self.exec_steps}] "
+                             f"or a multiple of exec_steps")
         if self.settle_steps and (self.settle_action is None or len(self.settle_action) != self.action_dim):
             raise ValueError(f"EnvSpec.settle_action must have action_dim={self.action_dim} entries when settling")
 
