@@ -42,8 +42,9 @@ encoder-sweep: $(STAMP)
 ablations: $(STAMP)
 	$(PY) -m vjepa_wam.sweep ablations --scale $(SCALE)
 
+LOGDIR ?= runs
 tensorboard: $(STAMP)
-	$(VENV)/bin/tensorboard --logdir runs --host 127.0.0.1 --port 6006
+	$(VENV)/bin/tensorboard --logdir $(LOGDIR) --host 127.0.0.1 --port 6006
 
 bench-inference: $(STAMP)
 	$(PY) benchmarks/inference.py
