@@ -107,13 +107,11 @@ def test_preprocess_applies_the_contract(encoders):
 
 
 def _state_digest(names: tuple[str, ...]) -> dict[str, str]:
+    """Per encoder and tensor (``name/key``) a SHA-1 of its float32 bytes, so a mismatch names the tensor."""
     digests = {}
     for name in names:
-        h = hashlib.sha1()
         for key, t in sorted(build_encoder(name).state_dict().items()):
-            h.update(key.encode())
-            h.update(t.detach().float().contiguous().numpy().tobytes())
-        digests[name] = h.hexdigest()
+            digests[f"{name}/{key}"] = hashlib.sha1(t.detach().float().contiguous().numpy().tobytes()).hexdigest()
     return digests
 
 
@@ -122,4 +120,6 @@ def test_tiny_weights_are_identical_across_processes():
         f"import json; from tests.encoders.test_calls import _state_digest; print(json.dumps(_state_digest({TINY!r})))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    assert json.loads(out.strip().splitlines()[-1]) == _state_digest(TINY)
+    theirs, ours = json.loads(out.strip().splitlines()[-1]), _state_digest(TINY)
+    assert theirs.keys() == ours.keys()
+    assert [k for k in ours if theirs[k] != ours[k]] == []
