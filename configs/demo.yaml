@@ -11,7 +11,6 @@ trainer:
   gradient_clip_val: 1.0
   log_every_n_steps: 25
   enable_progress_bar: false
-  limit_val_batches: 4
   check_val_every_n_epoch: null
   val_check_interval: 500
   num_sanity_val_steps: 0

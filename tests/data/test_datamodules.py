@@ -60,6 +60,32 @@ def test_two_ranks_two_workers_see_every_sample_exactly_once(tiny_root, dm_kwarg
     assert len(seen) == len(set(seen)) and set(seen) == _all_ids(tiny_root)
 
 
+def _episode_order(sample_ids):
+    order = []
+    for sid in sample_ids:
+        episode = sid.rsplit("/", 1)[0]
+        if episode not in order:
+            order.append(episode)
+    return order
+
+
+def test_finite_training_epochs_permute_the_shards_and_still_see_every_sample_once(tiny_root, dm_kwargs):
+    kwargs = dm_kwargs | {"shuffle_buffer": 0, "val_fraction": 0.0}
+    loaders = [JointDataModule(latents="cached", **kwargs).dataloader("train", rank=r, world_size=2) for r in range(2)]
+    orders = []
+    for _ in range(3):  # epochs 1-3
+        per_rank = [[sid for batch in loader for sid in batch[K.SAMPLE_ID]] for loader in loaders]
+        seen = per_rank[0] + per_rank[1]
+        assert len(seen) == len(set(seen)) and set(seen) == _all_ids(tiny_root)
+        orders.append(_episode_order(per_rank[0]))
+    assert len({tuple(o) for o in orders}) > 1, orders  # manifest order in every epoch: not permuted
+    again = JointDataModule(latents="cached", **kwargs).dataloader("train", rank=0, world_size=2)
+    assert _episode_order(sid for batch in again for sid in batch[K.SAMPLE_ID]) == orders[0]  # seeded
+    val = JointDataModule(latents="cached", **(kwargs | {"val_fraction": 0.5})).dataloader("val")
+    epochs = [_episode_order(sid for batch in val for sid in batch[K.SAMPLE_ID]) for _ in range(2)]
+    assert epochs[0] == epochs[1]  # validation keeps manifest order
+
+
 def test_resampled_epochs_equal_per_rank_and_seeded(dm_kwargs):
     kwargs = dm_kwargs | {"samples_per_epoch": 20, "shuffle_buffer": 6}
     dm = JointDataModule(latents="cached", **kwargs)

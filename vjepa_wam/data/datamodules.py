@@ -13,7 +13,8 @@ been built by the configured encoder: a mismatch raises naming both); ``latents:
 SAMPLE_ID, INSTRUCTION, TEXT_TOKENS / TEXT_MASK, STATE, ACTIONS / ACTION_MASK for the same samples.
 
 ``samples_per_epoch`` set: resampled shards and a fixed number of batches per rank (DDP-safe); unset: a
-finite epoch in which every sample of the split is seen exactly once across ranks and workers.
+finite epoch in which every sample of the split is seen exactly once across ranks and workers (training: the
+shards in a new seeded order each epoch).
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
@@ -280,6 +281,7 @@ class WAMDataModule(L.LightningDataModule):
             skip_corrupt=self.skip_corrupt_shards,
             latent_codec=self.precision,
             workers=self.num_workers,
+            shard_shuffle=train,
         )
         return SampleStream(cfg)
 

@@ -6,7 +6,9 @@ read record by record (a corrupted or truncated shard raises naming it, or is sk
 turned into samples, shuffled through a buffer and batched in the worker.
 
 * finite mode (``nbatches=None``): every sample of this rank's shards exactly once per epoch (rank r
-  takes shards r, r + world, ...; worker w of those every W-th);
+  takes shards r, r + world, ...; worker w of those every W-th); with ``shard_shuffle`` the shard list is
+  permuted each epoch first, the same permutation on every rank and worker (seeded by seed and epoch only),
+  so the ranks' shards stay disjoint;
 * resampled mode: each worker draws shards with replacement and stops after ``nbatches`` batches
   (``with_epoch``), so every rank yields the same number of batches and DDP never stalls.
 
@@ -59,6 +61,7 @@ class StreamConfig:
         skip_corrupt: warn and skip unreadable shards instead of raising.
         latent_codec: precision name of the cached latents.
         workers: dataloader workers (a resampled epoch has ``nbatches * max(1, workers)`` batches per rank).
+        shard_shuffle: finite mode: permute the shard order each epoch (training); False keeps manifest order.
     """
 
     shards: list[tuple[str, int]]
@@ -78,6 +81,7 @@ class StreamConfig:
     skip_corrupt: bool = False
     latent_codec: str = "bf16"
     workers: int = 0
+    shard_shuffle: bool = False
 
 
 class KeepAll:
@@ -148,6 +152,9 @@ class SampleStream(IterableDataset):
             source = wds.ResampledShards(urls, seed=seed, worker_seed=_zero, deterministic=True)
             yield from (s["url"] for s in source)
             return
+        if cfg.shard_shuffle:  # one permutation for all ranks and workers: their slices stay disjoint
+            order = np.random.default_rng([cfg.seed, self.epoch, 3]).permutation(len(urls))
+            urls = [urls[i] for i in order]
         listed = (s["url"] for s in wds.SimpleShardList(urls))
         by_node = itertools.islice(listed, cfg.rank, None, cfg.world_size)
         yield from (s["url"] for s in wds.split_by_worker({"url": u} for u in by_node))
