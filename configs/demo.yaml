@@ -63,7 +63,7 @@ data:
     chunk: 16
     views: [agentview]
     batch_size: 32
-    num_workers: 0
+    num_workers: 1                   # loads batches beside the step: the same batches as in-process
     shuffle_buffer: 1024
     samples_per_epoch: 8000
     val_fraction: 0.05

@@ -86,6 +86,22 @@ def test_finite_training_epochs_permute_the_shards_and_still_see_every_sample_on
     assert epochs[0] == epochs[1]  # validation keeps manifest order
 
 
+@pytest.mark.parametrize("extra", [{}, {"samples_per_epoch": 20}], ids=["finite", "resampled"])
+def test_a_worker_and_a_resumed_loader_see_the_in_process_epochs(dm_kwargs, extra):
+    kwargs = dm_kwargs | {"shuffle_buffer": 6} | extra
+
+    def epochs(loader, n=3):
+        return [[sid for batch in loader for sid in batch[K.SAMPLE_ID]] for _ in range(n)]
+
+    in_process = epochs(JointDataModule(latents="cached", **kwargs).dataloader("train"))
+    assert in_process[1] != in_process[2]
+    worker = epochs(JointDataModule(latents="cached", **(kwargs | {"num_workers": 1})).dataloader("train"))
+    assert worker == in_process
+    resumed = JointDataModule(latents="cached", **kwargs).dataloader("train")
+    resumed.resume(3, 0)  # a fresh process resuming at epoch 3 (EpochLoader counts epochs from 1)
+    assert epochs(resumed, 1) == in_process[2:]
+
+
 def test_resampled_epochs_equal_per_rank_and_seeded(dm_kwargs):
     kwargs = dm_kwargs | {"samples_per_epoch": 20, "shuffle_buffer": 6}
     dm = JointDataModule(latents="cached", **kwargs)

@@ -62,15 +62,16 @@ def test_a_mismatched_checkpoint_is_one_clear_error(tiny_root, tmp_path):
         run_fit("configs/tiny/pretrain.yaml", tiny_root, tmp_path / "runs", "--ckpt_path", ckpt)
 
 
-def test_interrupted_and_resumed_run_reproduces_the_losses(tiny_root, tmp_path):
-    full = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "a", "--trainer.max_steps", "6")
+@pytest.mark.parametrize("ckpt, resumed_steps", [("epoch=0-step=2.ckpt", range(2, 10)), ("epoch=1-step=6.ckpt", range(6, 10))])
+def test_interrupted_and_resumed_run_reproduces_the_losses(tiny_root, tmp_path, ckpt, resumed_steps):
+    full = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "a", "--trainer.max_steps", "10")
     ckpt_dir = Path(full.trainer.checkpoint_callback.dirpath)
-    resumed = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "b", "--trainer.max_steps", "6",
-                      "--ckpt_path", str(ckpt_dir / "epoch=0-step=2.ckpt"))
-    assert resumed.trainer.global_step == 6
+    resumed = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "b", "--trainer.max_steps", "10",
+                      "--ckpt_path", str(ckpt_dir / ckpt))
+    assert resumed.trainer.global_step == 10
     a = scalars(Path(full.trainer.logger.log_dir), f"train/{K.LOSS_TOTAL}")
     b = scalars(Path(resumed.trainer.logger.log_dir), f"train/{K.LOSS_TOTAL}")
-    assert sorted(b) == [2, 3, 4, 5]  # crosses the epoch boundary (4 batches per epoch)
+    assert sorted(b) == list(resumed_steps)  # crosses epoch boundaries (4 batches per epoch)
     for step in b:
         assert b[step] == pytest.approx(a[step], rel=1e-6, abs=1e-7), step
 

@@ -14,7 +14,8 @@ turned into samples, shuffled through a buffer and batched in the worker.
 
 Every random choice (shard draw, shuffle, augmentation) comes from generators seeded by (seed, rank,
 worker, epoch), so a stream is deterministic for a seed.  :class:`EpochLoader` advances the epoch in
-the main process before workers start, so successive epochs differ.
+the main process before workers start, so successive epochs differ; an epoch's stream is the same read
+in-process or by one dataloader worker, and in a process resumed at that epoch (``SampleStream.stream_epoch``).
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
@@ -134,10 +135,24 @@ class SampleStream(IterableDataset):
         return self.cfg.nbatches * max(1, self.cfg.workers)
 
     # -- seeding ---------------------------------------------------------------------------------
+    def stream_epoch(self) -> int:
+        """The epoch this pass belongs to, the same in-process, in fresh workers and in persistent workers.
+
+        In-process, ``epoch`` is it (set by :class:`EpochLoader`, also on resume).  A worker holds a copy of the
+        stream made when it started, so ``epoch`` is the one it started in, and ``_local_iter`` counts its passes
+        (always 1 for a fresh worker).
+        """
+        if get_worker_info() is None:
+            return self.epoch
+        return self.epoch + self._local_iter - 1
+
     def _rng(self, stage: int) -> np.random.Generator:
         info = get_worker_info()
         worker = info.id if info is not None else 0
-        return np.random.default_rng([self.cfg.seed, self.cfg.rank, worker, self.epoch, self._local_iter, stage])
+        epoch = self.stream_epoch()
+        # The epoch enters twice: earlier versions seeded with (epoch, passes so far), equal in an uninterrupted
+        # in-process run, so those runs keep their streams.
+        return np.random.default_rng([self.cfg.seed, self.cfg.rank, worker, epoch, epoch, stage])
 
     # -- stages -----------------------------------------------------------------------------------
     def _shard_urls(self) -> Iterator[str]:
