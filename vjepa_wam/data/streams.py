@@ -168,7 +168,7 @@ class SampleStream(IterableDataset):
             yield from (s["url"] for s in source)
             return
         if cfg.shard_shuffle:  # one permutation for all ranks and workers: their slices stay disjoint
-            order = np.random.default_rng([cfg.seed, self.epoch, 3]).permutation(len(urls))
+            order = np.random.default_rng([cfg.seed, self.stream_epoch(), 3]).permutation(len(urls))
             urls = [urls[i] for i in order]
         listed = (s["url"] for s in wds.SimpleShardList(urls))
         by_node = itertools.islice(listed, cfg.rank, None, cfg.world_size)
