@@ -62,7 +62,9 @@ def test_a_mismatched_checkpoint_is_one_clear_error(tiny_root, tmp_path):
         run_fit("configs/tiny/pretrain.yaml", tiny_root, tmp_path / "runs", "--ckpt_path", ckpt)
 
 
-@pytest.mark.parametrize("ckpt, resumed_steps", [("epoch=0-step=2.ckpt", range(2, 10)), ("epoch=1-step=6.ckpt", range(6, 10))])
+@pytest.mark.parametrize(
+    "ckpt, resumed_steps", [("epoch=0-step=2.ckpt", range(2, 10)), ("epoch=1-step=6.ckpt", range(6, 10))]
+)
 def test_interrupted_and_resumed_run_reproduces_the_losses(tiny_root, tmp_path, ckpt, resumed_steps):
     full = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "a", "--trainer.max_steps", "10")
     ckpt_dir = Path(full.trainer.checkpoint_callback.dirpath)
