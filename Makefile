@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout clean
+.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
 
 venv: $(STAMP)
 
@@ -63,6 +63,9 @@ bench-data: $(STAMP)
 
 bench-rollout: $(STAMP)
 	$(PY) benchmarks/rollout.py
+
+bench-render: $(STAMP)
+	$(PY) benchmarks/render.py
 
 clean:
 	rm -rf runs results .pytest_cache

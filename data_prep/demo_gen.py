@@ -74,9 +74,10 @@ def record_demo(env: Any, seed: int, noise: float = 0.0) -> dict[str, Any]:
         if noise > 0:
             drift = 0.7 * drift + np.sqrt(1 - 0.7**2) * rng.normal(0.0, noise, size=3)
             executed[:3] = np.clip(executed[:3] + drift, -1.0, 1.0)
-        obs, success = env.step(executed, render=True)
+        _, success = env.step(executed, render=False)
         if success:
-            break
+            break  # the frame after the last action is never stored: not rendered
+        obs = env.observation()
     return {
         "seed": seed,
         "success": bool(success),

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from vjepa_wam.sim import list_episodes
-from vjepa_wam.sim.demo import CELL_Y, EVAL_SEED_OFFSET, INSTRUCTIONS, JITTER_M, ROW_X, ZONE_RADIUS_M, DemoEnv
+from vjepa_wam.sim.demo import (
+    CELL_Y, DEMO_CAMERAS, EVAL_SEED_OFFSET, INSTRUCTIONS, JITTER_M, ROW_X, ZONE_RADIUS_M, DemoEnv,
+)
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +95,29 @@ def test_observations_are_policy_safe_and_vision_is_needed(demo_env):
     assert np.abs(first.images["agentview"].astype(int) - other.images["agentview"]).mean() > 0.5
     table_rows = first.images["agentview"][40:]
     assert table_rows.mean() > 150  # upright: the bright table fills the lower half of the view
+
+
+def test_culling_geoms_outside_the_view_leaves_every_frame_identical(demo_env):
+    """Frustum culling is only a speed-up: frames along noisy expert episodes (the arm swinging into and out of
+    view), in both views' cameras, are bit-identical with and without it, and geom groups are restored."""
+    groups = demo_env.sim.model._model.geom_group.copy()
+    culled, frames = [], 0
+    try:
+        for seed in (0, 3, 5):
+            for step in demo_env.noisy_expert_walk(seed, 0.6, steps=40):
+                for view, camera in DEMO_CAMERAS.items():
+                    if step % 4:
+                        continue
+                    culled.append(len(demo_env._outside_view(demo_env.sim.model.camera_name2id(camera))))
+                    demo_env.cull = True
+                    fast = demo_env.render(view)
+                    demo_env.cull = False
+                    assert np.array_equal(fast, demo_env.render(view)), (seed, step, view)
+                    frames += 1
+    finally:
+        demo_env.cull = True
+    assert frames >= 20 and min(culled) > 0  # something is culled in every frame checked
+    assert np.array_equal(demo_env.sim.model._model.geom_group, groups)
 
 
 def test_blind_env_returns_black_images():

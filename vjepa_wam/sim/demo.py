@@ -38,7 +38,7 @@ the demonstration seeds (``EVAL_SEED_OFFSET``), and episode i of each task share
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -134,11 +134,12 @@ class DemoEnv(SimEnv):
         blind: return black images (the blind control); nothing is rendered.
         random_start: start the gripper at a random point above the table (False: robosuite's home pose).
         floor: a workspace floor ``FLOOR_M`` above the table (z actions that would go below are raised).
+        cull: skip drawing geoms wholly outside the camera's view (identical frames, about 12% cheaper here).
     """
 
     def __init__(self, cameras: Sequence[str] = ("agentview",), image_size: int = 64, max_steps: int = 80,
                  exec_steps: int = 8, past_offset: int = 4, blind: bool = False, random_start: bool = True,
-                 floor: bool = True) -> None:
+                 floor: bool = True, cull: bool = True) -> None:
         unknown = set(cameras) - set(DEMO_CAMERAS)
         if unknown or not cameras:
             raise ValueError(f"demo views {list(cameras)}: expected a non-empty subset of {list(DEMO_CAMERAS)}")
@@ -148,6 +149,9 @@ class DemoEnv(SimEnv):
         self.blind, self.random_start = blind, random_start
         self.floor_z = TABLE_TOP_Z + FLOOR_M if floor else None
         self._env = _make_scene(self.spec.fps)
+        self.cull = cull
+        geomgroup = np.asarray(self.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
+        self._drawn_groups, self._hidden_group = geomgroup, int(np.flatnonzero(~geomgroup)[0])
         self.target = TARGETS[0]
         self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
         self._last: Observation | None = None
@@ -227,8 +231,35 @@ class DemoEnv(SimEnv):
         side = self.spec.image_size
         if self.blind:
             return np.zeros((side, side, 3), dtype=np.uint8)
-        image = self.sim.render(camera_name=DEMO_CAMERAS[view], width=side, height=side)
+        camera = DEMO_CAMERAS[view]
+        hidden = self._outside_view(self.sim.model.camera_name2id(camera)) if self.cull else np.zeros(0, int)
+        groups = self.sim.model._model.geom_group
+        shown = groups[hidden].copy()
+        groups[hidden] = self._hidden_group
+        try:
+            image = self.sim.render(camera_name=camera, width=side, height=side)
+        finally:
+            groups[hidden] = shown
         return np.ascontiguousarray(image[::-1])
+
+    def _outside_view(self, camera_id: int) -> np.ndarray:
+        """Drawn geoms whose bounding spheres lie wholly outside the camera's view frustum.
+
+        llvmpipe transforms every vertex of every drawn mesh, in view or not, and most of the Panda's 168k mesh
+        faces are above the 64 px front view most of the time.  A geom whose bounding sphere
+        (``geom_rbound`` about ``geom_xpos``, the pose ``mjv_updateScene`` draws) is wholly outside one of the
+        frustum's side planes, or wholly behind the camera, adds no pixel: with reflections off and no shadow cast
+        in this scene, the frame is identical without it (checked in tests), and cheaper.
+        """
+        model, data = self.sim.model._model, self.sim.data._data
+        rot = data.cam_xmat[camera_id].reshape(3, 3)
+        p = (data.geom_xpos - data.cam_xpos[camera_id]) @ rot  # camera frame: x right, y up, looking along -z
+        half = np.radians(model.cam_fovy[camera_id]) / 2  # square images: the same half-angle across
+        cos, sin, depth, radius = np.cos(half), np.sin(half), -p[:, 2], model.geom_rbound
+        outside = ((np.abs(p[:, 0]) * cos - depth * sin > radius) | (np.abs(p[:, 1]) * cos - depth * sin > radius)
+                   | (depth < -radius))
+        drawn = self._drawn_groups[np.clip(model.geom_group, 0, len(self._drawn_groups) - 1)]
+        return np.flatnonzero(outside & drawn & (radius > 0))
 
     def observation(self) -> Observation:
         state = self.robot_state()
@@ -276,6 +307,20 @@ class DemoEnv(SimEnv):
 
     def close(self) -> None:
         self._env.close()
+
+    def noisy_expert_walk(self, seed: int, noise: float, steps: int | None = None) -> Iterator[int]:
+        """Resets to ``seed`` (unrendered) and steps the expert with Gaussian noise of std ``noise`` on its
+        translation, yielding the step index before each action, until success, a failed reach or ``steps``
+        (default the step limit): states where the arm swings into and out of view, for render checks."""
+        self.reset(seed=seed, render=False)
+        rng = np.random.default_rng((seed, 29))
+        for step in range(self.spec.max_steps if steps is None else steps):
+            yield step
+            action = self.expert_action()
+            action[:3] = np.clip(action[:3] + rng.normal(0.0, noise, 3), -1.0, 1.0)
+            _, success = self.step(action, render=False)
+            if success or self.spoiled:
+                return
 
     @classmethod
     def episodes(cls, tasks: Sequence[str] | None = None, episodes_per_task: int | None = None,
