@@ -119,6 +119,25 @@ def test_ablation_switches(tiny_root, ablation, future_queries, lam):
         assert losses.future > 0 and losses.total == losses.action  # still computed, weighted 0
 
 
+def test_lr_multipliers_give_modules_their_own_rates(tmp_path):
+    overlay = tmp_path / "lr.yaml"
+    overlay.write_text("model:\n  init_args:\n    lr_multipliers: {model.expert: 2.0, model.expert.blocks.0: 0.5}\n")
+    base = build_module_from_config([str(REPO / "configs/tiny/joint.yaml")], device="cpu")
+    (plain,) = base.build_optimizer().param_groups
+    module = build_module_from_config([str(REPO / "configs/tiny/joint.yaml"), str(overlay)], device="cpu")
+    opt = module.build_optimizer()
+    rate = {id(p): g["lr"] for g in opt.param_groups for p in g["params"]}
+    names = dict(module.named_parameters())
+    assert rate[id(names["model.predictor.context_proj.weight"])] == plain["lr"]
+    assert rate[id(names["model.expert.blocks.1.qkv.weight"])] == 2.0 * plain["lr"]
+    assert rate[id(names["model.expert.blocks.0.qkv.weight"])] == 0.5 * plain["lr"]  # the longest prefix wins
+    assert sum(len(g["params"]) for g in opt.param_groups) == len(plain["params"])
+    overlay.write_text("model:\n  init_args:\n    lr_multipliers: {model.expertt: 2.0}\n")
+    bad = build_module_from_config([str(REPO / "configs/tiny/joint.yaml"), str(overlay)], device="cpu")
+    with pytest.raises(ValueError, match="'model.expertt' matches no trainable parameter"):
+        bad.build_optimizer()
+
+
 def test_validate_runs_a_libero_task_from_a_tiny_checkpoint(tiny_root, tmp_path):
     joint = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "runs", "--trainer.max_steps", "2")
     ckpt = joint.trainer.checkpoint_callback.last_model_path

@@ -62,6 +62,8 @@ class StageModule(L.LightningModule):
         warmup_steps: absolute warm-up steps; overrides ``warmup_fraction`` when set (DROID: 5000).
         seed: seeds the per-step flow noise and time (deterministic resume).
         latent_map_every_n_steps: cadence of the PCA latent-map images in TensorBoard (0 = off).
+        lr_multipliers: per-module learning-rate factors, keyed by parameter-name prefix (``{"model.expert": 2.0}``:
+            the action expert at twice the optimizer's rate); the longest matching prefix wins.
     """
 
     stage: str = ""
@@ -83,6 +85,7 @@ class StageModule(L.LightningModule):
         warmup_steps: int | None = None,
         seed: int = 7,
         latent_map_every_n_steps: int = 500,
+        lr_multipliers: dict[str, float] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters(ignore=["optimizer"])
@@ -147,8 +150,34 @@ class StageModule(L.LightningModule):
         self._step(batch, "test")
 
     # -- optimisation ---------------------------------------------------------------------------
+    def parameter_groups(self) -> list[dict[str, Any]]:
+        """Trainable parameters grouped by their ``lr_multipliers`` factor (one group when none is set)."""
+        multipliers = dict(self.hparams.get("lr_multipliers") or {})
+        named = [(n, p) for n, p in self.named_parameters() if p.requires_grad]
+        names = {n for n, _ in named}
+        for prefix, factor in multipliers.items():
+            if not any(n == prefix or n.startswith(prefix + ".") for n in names):
+                raise ValueError(f"lr_multipliers key {prefix!r} matches no trainable parameter "
+                                 f"(expected a parameter-name prefix such as 'model.expert')")
+            if not (isinstance(factor, (int, float)) and factor > 0):
+                raise ValueError(f"lr_multipliers[{prefix!r}] = {factor!r}: expected a positive number")
+        groups: dict[float, list[torch.nn.Parameter]] = {}
+        for name, param in named:
+            matches = [k for k in multipliers if name == k or name.startswith(k + ".")]
+            factor = float(multipliers[max(matches, key=len)]) if matches else 1.0
+            groups.setdefault(factor, []).append(param)
+        return [{"params": params, "lr_multiplier": factor} for factor, params in groups.items()]
+
+    def build_optimizer(self) -> torch.optim.Optimizer:
+        """The configured optimizer over the trainable parameters, each group at its ``lr_multipliers`` rate."""
+        groups = self.parameter_groups()
+        opt = self.optimizer_factory(groups if len(groups) > 1 else groups[0]["params"])
+        for group in opt.param_groups:
+            group["lr"] *= group.get("lr_multiplier", 1.0)
+        return opt
+
     def configure_optimizers(self):
-        opt = self.optimizer_factory(self.parameters())
+        opt = self.build_optimizer()
         total = max(1, int(self.trainer.estimated_stepping_batches))
         hp = self.hparams
         fraction = hp.warmup_fraction if hp.warmup_steps is None else hp.warmup_steps / total
