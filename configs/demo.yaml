@@ -1,13 +1,14 @@
 # The embedded default (`make demo`): the two-cube reach task of vjepa_wam/sim/demo.py, trained and evaluated on a
-# CPU.  Frozen encoder: the seeded V-JEPA 2.1-architecture tiny encoder (swap in real weights with
-# --model.init_args.encoder vjepa2_1_vitl16 --model.init_args.encoder_weights PATH, and the same for data);
+# CPU.  Frozen encoder: the seeded V-JEPA 2.1-architecture tiny encoder with 16 px patches, 4 x 4 latent tokens per
+# 64 px frame (swap in real weights with --model.init_args.encoder vjepa2_1_vitl16
+# --model.init_args.encoder_weights PATH, and the same for data);
 # text: the offline MiniLM.  Data root written by `make demo` (python -m vjepa_wam.demo).
 seed_everything: 7
 trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 1700
+  max_steps: 2200
   gradient_clip_val: 1.0
   log_every_n_steps: 25
   enable_progress_bar: false
@@ -36,7 +37,7 @@ trainer:
 model:
   class_path: vjepa_wam.modules.WorldActionTraining
   init_args:
-    encoder: vjepa2_1_tiny
+    encoder: vjepa2_1_tiny_p16
     text_encoder: minilm_l6
     views: [agentview]
     context_tubelets: 1
@@ -57,7 +58,7 @@ data:
   init_args:
     root: results/demo/data
     latents: cached
-    encoder: vjepa2_1_tiny
+    encoder: vjepa2_1_tiny_p16
     text_encoder: minilm_l6
     clip_offsets: [-4, 0, 4, 8, 12, 16]
     chunk: 16

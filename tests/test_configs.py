@@ -49,3 +49,12 @@ def test_no_absolute_paths_in_configs():
         for line in p.read_text().splitlines():
             value = line.split("#")[0]
             assert ": /" not in value and "- /" not in value, f"{p}: {line}"
+
+
+def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
+    import yaml
+
+    from vjepa_wam import demo
+
+    cfg = yaml.safe_load((REPO / "configs/demo.yaml").read_text())
+    assert cfg["model"]["init_args"]["encoder"] == cfg["data"]["init_args"]["encoder"] == demo.ENCODER

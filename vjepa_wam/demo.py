@@ -2,7 +2,7 @@
 
 1. scripted-expert demonstrations in the demo task (``python -m data_prep.demo_gen``, original LIBERO HDF5 layout);
 2. ``vjepa-wam-prep libero-hdf5`` -> shards, ``stats``, ``text --text-encoder minilm_l6``, ``latents`` of the frozen
-   tiny V-JEPA 2.1-architecture encoder;
+   tiny V-JEPA 2.1-architecture encoder (``vjepa2_1_tiny_p16``: 16 px patches, 4 x 4 tokens per frame);
 3. ``vjepa-wam fit --config configs/demo.yaml``;
 4. ``vjepa-wam validate --ckpt_path last.ckpt`` runs the rollout callback; the success rate is printed and written to
    ``results/demo/eval.json`` (``success_rate``, ``episodes``, ``per_instruction``, ``seconds``).
@@ -12,7 +12,7 @@ layout (``vjepa_wam.sim.demo.task_layout`` in ``demo_gen.json``) are refused wit
 ``--blind`` trains and evaluates the same recipe with every visual latent zeroed (``make demo-blind``; results in
 ``results/demo_blind``).
 
-    python -m vjepa_wam.demo [--blind] [--episodes 450] [--max-steps 1700] [--eval-episodes 12] [--out results/demo]
+    python -m vjepa_wam.demo [--blind] [--episodes 450] [--max-steps 2200] [--eval-episodes 12] [--out results/demo]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from vjepa_wam.data.shards import write_json_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
-ENCODER, TEXT_ENCODER = "vjepa2_1_tiny", "minilm_l6"
+ENCODER, TEXT_ENCODER = "vjepa2_1_tiny_p16", "minilm_l6"  # as in configs/demo.yaml
 CLIP_OFFSETS, CHUNK = ("-4", "0", "4", "8", "12", "16"), "16"
 EPISODES = 450  # expert demonstrations: 225 scenes, each with both instructions
 EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)

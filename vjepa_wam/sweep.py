@@ -25,7 +25,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from vjepa_wam.demo import REPO, eval_json, prepare_data, run, train_and_evaluate
+from vjepa_wam.demo import ENCODER, REPO, eval_json, prepare_data, run, train_and_evaluate
 
 ABLATIONS = {"full": "Full model", "context_only": "Context-only", "no_future_loss": "Future queries, no future loss"}
 ENCODER_COLUMNS = ["encoder", "family", "frozen_params_M", "latent_dim", "success_demo", "episodes",
@@ -159,7 +159,7 @@ def sweep_ablations(args: argparse.Namespace) -> list[dict]:
         row = {"configuration": label, "future_queries": key != "context_only", "future_loss": key == "full"}
         if args.scale == "demo":
             row.update(demo_run(out / "ablations" / key, REPO / args.data, ["--config", fragment], args.max_steps,
-                                args.eval_episodes, "vjepa2_1_tiny"))
+                                args.eval_episodes, ENCODER))
         else:
             row.update(paper_run(out / "ablations" / key, [fragment], "vjepa2_1_vitl16"))
         rows.append(row)

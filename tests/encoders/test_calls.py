@@ -116,10 +116,20 @@ def _state_digest(names: tuple[str, ...]) -> dict[str, str]:
 
 
 def test_tiny_weights_are_identical_across_processes():
+    names = [*TINY, "vjepa2_1_tiny_p16"]  # the demo's encoder too: make demo's determinism rests on it
     code = (
-        f"import json; from tests.encoders.test_calls import _state_digest; print(json.dumps(_state_digest({TINY!r})))"
+        f"import json; from tests.encoders.test_calls import _state_digest; print(json.dumps(_state_digest({names!r})))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
-    theirs, ours = json.loads(out.strip().splitlines()[-1]), _state_digest(TINY)
+    theirs, ours = json.loads(out.strip().splitlines()[-1]), _state_digest(names)
     assert theirs.keys() == ours.keys()
     assert [k for k in ours if theirs[k] != ours[k]] == []
+
+
+def test_the_16_px_patch_variant_gives_a_4_by_4_grid(clip):
+    enc = build_encoder("vjepa2_1_tiny_p16")
+    assert enc.contract.grid == (4, 4) and enc.contract.dim == 64
+    context, targets = enc.encode_context(clip, 1), enc.encode_targets(clip, 1)
+    tubelets = FRAMES // enc.contract.tubelet_size
+    assert context.shape == (clip.shape[0], clip.shape[1] * 16, 64)
+    assert targets.shape == (clip.shape[0], clip.shape[1] * 16 * (tubelets - 1), 64)

@@ -281,6 +281,8 @@ _ENTRIES = (
      FMT_21.format(key="target_encoder", file="vjepa2_1_vitg_384.pt"), "V-JEPA 2.1 ViT-g/16"),
     ("vjepa2_1_tiny", "vjepa2_1", _arch_21(64, 2, 2, 4.0, 8, "ema_encoder"), 64, False,
      FMT_21.format(key="ema_encoder", file="tests"), "tiny random V-JEPA 2.1 (tests, CPU demo)"),
+    ("vjepa2_1_tiny_p16", "vjepa2_1", _arch_21(64, 2, 2, 4.0, 16, "ema_encoder"), 64, False,
+     FMT_21.format(key="ema_encoder", file="tests"), "tiny random V-JEPA 2.1 with 16 px patches (4 x 4 tokens)"),
     ("vjepa2_vitl16", "vjepa2", _arch_2(1024, 24, 16, 4.0, 16), 224, True,
      FMT_2.format(file="vitl.pt", hub="facebook/vjepa2-vitl-fpc64-256"), "V-JEPA 2 ViT-L/16"),
     ("vjepa2_vitg16", "vjepa2", _arch_2(1408, 40, 22, 48 / 11, 16), 224, True,
