@@ -245,11 +245,11 @@ class DemoEnv(SimEnv):
     def _outside_view(self, camera_id: int) -> np.ndarray:
         """Drawn geoms whose bounding spheres lie wholly outside the camera's view frustum.
 
-        llvmpipe transforms every vertex of every drawn mesh, in view or not, and most of the Panda's 168k mesh
-        faces are above the 64 px front view most of the time.  A geom whose bounding sphere
-        (``geom_rbound`` about ``geom_xpos``, the pose ``mjv_updateScene`` draws) is wholly outside one of the
-        frustum's side planes, or wholly behind the camera, adds no pixel: with reflections off and no shadow cast
-        in this scene, the frame is identical without it (checked in tests), and cheaper.
+        llvmpipe processes every drawn mesh, in view or not, and most of the Panda's arm is above the 64 px front
+        view most of the time (skipping it saves about 12% of a frame here: ``make bench-render``).  A geom whose
+        bounding sphere (``geom_rbound`` about ``geom_xpos``, the pose ``mjv_updateScene`` draws) is wholly outside
+        one of the frustum's side planes, or wholly behind the camera, adds no pixel: with reflections off and no
+        shadow cast in this scene, the frame is identical without it (checked in tests).
         """
         model, data = self.sim.model._model, self.sim.data._data
         rot = data.cam_xmat[camera_id].reshape(3, 3)
