@@ -33,7 +33,7 @@ trainer:
         env_kwargs: {exec_steps: 4}    # replan every 4 of the 16 predicted steps
         num_workers: 2
         video_episodes: 2
-        temporal_ensemble: 0.1         # ACT-style ensembling of the overlapping chunks (see README)
+        control: {mode: sync_te, ensemble_decay: 0.1}   # ACT-style ensembling of the overlapping chunks (docs/control.md)
 model:
   class_path: vjepa_wam.modules.WorldActionTraining
   init_args:

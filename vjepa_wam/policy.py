@@ -7,6 +7,9 @@ The flow-matching noise of each chunk comes from its episode's own generator (:c
 evaluation is reproducible: the same checkpoint, seed and episodes give the same rollouts whatever the number of
 simulator workers and however their requests were batched.
 
+A request that carries the running plan (``PolicyRequest.prefix``, the ``rtc`` execution mode) gets its chunk
+by real-time chunking (``vjepa_wam.control.rtc``) over the same velocity function.
+
 Shape letters as in ``vjepa_wam/constants.py``.
 """
 
@@ -129,49 +132,22 @@ class WAMPolicy:
         if module.hparams.blind:
             context = torch.zeros_like(context)
         noise = None if self.noise is None else self.noise.draw([r.episode_id for r in requests]).to(self.device)
-        actions = module.model.predict_actions(context, text, text_mask, state, steps=module.hparams.euler_steps,
-                                               noise_BKA=noise)
+        if any(r.prefix is not None for r in requests):
+            actions = self._rtc_actions(requests, context, text, text_mask, state, noise)
+        else:
+            actions = module.model.predict_actions(context, text, text_mask, state, steps=module.hparams.euler_steps,
+                                                   noise_BKA=noise)
         actions = self.normalizer.denormalize_actions(actions.float().cpu())
         return [a.numpy() for a in actions]
 
+    def _rtc_actions(self, requests, context, text, text_mask, state, noise) -> torch.Tensor:
+        """Real-time chunking of the requests that carry the running plan (the others: plain sampling)."""
+        from vjepa_wam.control.rtc import rtc_sample, stack_prefixes
 
-class TemporalEnsemble:
-    """Temporal ensembling of overlapping action chunks (ACT, Zhao et al. 2023) around any ``Policy``.
-
-    Each episode asks for a chunk every ``exec_steps`` executed actions, so the chunks of its last few requests
-    all predict the steps about to run.  The returned chunk's first ``exec_steps`` rows are the weighted mean of
-    every stored prediction for that step, weights ``exp(-decay * i)`` with ``i = 0`` the oldest (ACT's
-    convention: older plans count more, which damps a plan that flips between two targets); later rows are the
-    newest chunk's.  Replanning frequency and cost are unchanged.  History is kept per ``episode_id``.
-
-    Args:
-        policy: the wrapped policy (returns (K, A) raw chunks).
-        exec_steps: actions the simulator executes per request (the suite's ``exec_steps``).
-        decay: the weight decay per newer chunk (0: a plain mean).
-    """
-
-    def __init__(self, policy, exec_steps: int, decay: float = 0.1) -> None:
-        if exec_steps < 1 or decay < 0:
-            raise ValueError(f"TemporalEnsemble: exec_steps must be >= 1 and decay >= 0 (got {exec_steps}, {decay})")
-        self.policy, self.exec_steps, self.decay = policy, int(exec_steps), float(decay)
-        self._history: dict[str, list[tuple[int, np.ndarray]]] = {}  # episode -> (steps since issued, chunk)
-
-    def act(self, requests) -> list[np.ndarray]:
-        chunks = self.policy.act(requests)
-        out = []
-        for request, chunk in zip(requests, chunks, strict=True):
-            if len(chunk) < self.exec_steps:
-                raise ValueError(
-                    f"episode {request.episode_id}: a chunk of {len(chunk)} actions for exec_steps {self.exec_steps}"
-                )
-            older = self._history.get(request.episode_id, [])
-            history = [(age + self.exec_steps, c) for age, c in older if age + self.exec_steps < len(c)]
-            history.append((0, chunk))  # oldest first
-            self._history[request.episode_id] = history
-            blended = np.array(chunk, copy=True)
-            for j in range(self.exec_steps):
-                predictions = np.stack([c[age + j] for age, c in history if age + j < len(c)])
-                weights = np.exp(-self.decay * np.arange(len(predictions)))
-                blended[j] = weights @ predictions / weights.sum()
-            out.append(blended)
-        return out
+        model = self.module.model
+        if noise is None:
+            noise = torch.randn(len(requests), model.expert.chunk, model.expert.action_dim, device=self.device)
+        targets = stack_prefixes([r.prefix for r in requests], model.expert.chunk,
+                                 lambda a: self.normalizer.normalize_actions(a).float(), self.device)
+        velocity = model.velocity_fn(context, text, text_mask, state)
+        return rtc_sample(velocity, noise, *targets, steps=self.module.hparams.euler_steps)

@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from lightning.pytorch.trainer.states import TrainerFn
 
+from vjepa_wam.control import ControlConfig
 from vjepa_wam.sim import EvalSummary, list_episodes, run_evaluation
 
 VIDEO_FPS = 10
@@ -82,8 +83,9 @@ class RolloutEvaluation(L.Callback):
         timeout_s: seconds a worker may take to answer one message before its episode fails.
         python: interpreter for the workers (None: the trainer's).
         suite_kwargs: options of the suite's episode listing (e.g. LIBERO-Plus ``categories``, demo ``first_seed``).
-        temporal_ensemble: ACT-style temporal ensembling of overlapping chunks with this weight decay
-            (``vjepa_wam.policy.TemporalEnsemble``; needs ``env_kwargs.exec_steps``); None: the newest chunk only.
+        control: how chunks are executed (``vjepa_wam.control.ControlConfig``: ``mode`` sync | sync_te | async |
+            async_te | rtc, ``delay_steps`` or ``latency_ms``, ``ensemble_decay``, ``one_euro``, ``max_guidance``);
+            None: ``sync``, the newest chunk only.
         noise_seed: seed of the policy's per-episode flow noise (``vjepa_wam.policy.EpisodeNoise``): the same
             checkpoint gives the same rollouts; another seed re-rolls them.  None: torch's global generator.
     """
@@ -101,7 +103,7 @@ class RolloutEvaluation(L.Callback):
         timeout_s: float = 600.0,
         python: str | None = None,
         suite_kwargs: dict[str, Any] | None = None,
-        temporal_ensemble: float | None = None,
+        control: ControlConfig | None = None,
         noise_seed: int | None = 0,
     ) -> None:
         for name, value in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
@@ -112,9 +114,7 @@ class RolloutEvaluation(L.Callback):
         self.every_n_epochs, self.every_n_steps = every_n_epochs, every_n_steps
         self.num_workers, self.video_episodes, self.timeout_s = num_workers, video_episodes, timeout_s
         self.python, self.suite_kwargs = python, dict(suite_kwargs or {})
-        if temporal_ensemble is not None and "exec_steps" not in self.env_kwargs:
-            raise ValueError("RolloutEvaluation.temporal_ensemble needs env_kwargs.exec_steps (actions per request)")
-        self.temporal_ensemble, self.noise_seed = temporal_ensemble, noise_seed
+        self.control, self.noise_seed = control or ControlConfig(), noise_seed
         self.last_summary: EvalSummary | None = None
         self._last_step = -1
 
@@ -165,12 +165,13 @@ class RolloutEvaluation(L.Callback):
                     self.suite,
                     self.env_kwargs,
                     episodes,
-                    self.policy(pl_module),
+                    pl_module.rollout_policy(noise_seed=self.noise_seed),
                     num_workers=self.num_workers,
                     out_jsonl=out_dir / "episodes.jsonl",
                     timeout_s=self.timeout_s,
                     python=self.python,
                     video_episodes=self.video_episodes,
+                    control=self.control,
                 )
         finally:
             pl_module.train(was_training)
@@ -180,19 +181,11 @@ class RolloutEvaluation(L.Callback):
             "epoch": trainer.current_epoch,
             "seconds": summary.seconds,
             "success_rate": summary.success_rate,
+            "control": self.control.to_dict(),
             "tables": summary.tables,
         }
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
         return summary
-
-    def policy(self, pl_module: L.LightningModule):
-        """The module's rollout policy, temporally ensembled when ``temporal_ensemble`` is set."""
-        policy = pl_module.rollout_policy(noise_seed=self.noise_seed)
-        if self.temporal_ensemble is None:
-            return policy
-        from vjepa_wam.policy import TemporalEnsemble
-
-        return TemporalEnsemble(policy, self.env_kwargs["exec_steps"], self.temporal_ensemble)
 
     def _log_videos(self, trainer: L.Trainer, summary: EvalSummary) -> None:
         for logger in trainer.loggers:

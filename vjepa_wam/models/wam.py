@@ -10,6 +10,7 @@ Shape letters as in ``vjepa_wam/constants.py``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -87,6 +88,29 @@ class WorldActionModel(nn.Module):
             l_future = future_l1(pred.future_BND, batch[K.TARGET_LATENTS])
         return WAMLosses(l_action, l_future, l_action + lambda_future * l_future, pred.future_BND)
 
+    def velocity_fn(
+        self,
+        context_BND: torch.Tensor,
+        text_BLE: torch.Tensor,
+        text_mask_BL: torch.Tensor,
+        state_BS: torch.Tensor,
+        cached: bool = True,
+    ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """The expert's velocity ``v(a_tau_BKA, tau_B)`` of one decision: the function ``predict_actions``
+        integrates, for guided samplers (``vjepa_wam.control.rtc``).  The predictor's interface and the condition
+        tokens are computed once, without gradients (``cached=False``: the interface at every call); the velocity
+        is differentiable in ``a_tau`` when called with gradients enabled.
+        """
+
+        def interface():
+            with torch.no_grad():
+                return self.predictor(context_BND, text_BLE, text_mask_BL, state_BS).interface
+
+        with torch.no_grad():
+            cond = self.expert.condition_tokens(text_BLE, text_mask_BL, state_BS)
+        cache = interface() if cached else None
+        return lambda x, tau: self.expert(x, tau, cache or interface(), cond)
+
     @torch.no_grad()
     def predict_actions(
         self,
@@ -105,10 +129,5 @@ class WorldActionModel(nn.Module):
         b = context_BND.shape[0]
         if noise_BKA is None:
             noise_BKA = torch.randn(b, self.expert.chunk, self.expert.action_dim, device=context_BND.device)
-        cond = self.expert.condition_tokens(text_BLE, text_mask_BL, state_BS)
-
-        def interface():
-            return self.predictor(context_BND, text_BLE, text_mask_BL, state_BS).interface
-
-        cache = interface() if cached else None
-        return euler_sample(lambda x, tau: self.expert(x, tau, cache or interface(), cond), noise_BKA, steps)
+        velocity = self.velocity_fn(context_BND, text_BLE, text_mask_BL, state_BS, cached)
+        return euler_sample(velocity, noise_BKA, steps)

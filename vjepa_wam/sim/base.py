@@ -10,7 +10,8 @@ robosuite 1.4, RoboCasa-GR1 robosuite 1.5), so nothing that crosses a process bo
 * :func:`run_episode` is the protocol loop: settling steps with the neutral action, then decision steps
   where the policy gets the current frame and the frame ``past_offset`` env steps earlier, executes
   ``exec_steps`` actions of each chunk (gripper binarized if the suite says so), and stops at success or
-  ``max_steps`` policy steps.
+  ``max_steps`` policy steps.  How chunks are executed (synchronously, or asynchronously under a simulated
+  inference delay, with ensembling, filtering or real-time chunking) is ``vjepa_wam.control``'s.
 * The registry maps a suite name to ``"module:Class"`` so workers build their simulator lazily from a
   picklable description, and importing this package never imports a simulator.
 
@@ -28,6 +29,9 @@ from dataclasses import asdict, dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+
+from vjepa_wam.control.config import ActionPrefix, ControlConfig
+from vjepa_wam.control.executor import ChunkExecutor, action_jerk
 
 
 # -- data passed between simulator, worker and policy -------------------------------------------------
@@ -108,12 +112,14 @@ class PolicyRequest:
         state: (S,) float32 raw proprioception at the current frame.
         instruction: the task instruction.
         episode_id: which episode this request belongs to.
+        prefix: real-time chunking (``control.mode: rtc``): the plan that runs while this request is in flight.
     """
 
     frames: dict[str, np.ndarray]
     state: np.ndarray
     instruction: str
     episode_id: str
+    prefix: ActionPrefix | None = None
 
 
 class Policy(Protocol):
@@ -164,6 +170,7 @@ class EpisodeOutcome:
         reason: why the episode failed ("" on success).
         instruction: the instruction the policy saw.
         video_THWC: uint8 frames of the cameras side by side, when recorded.
+        jerk: mean |second difference| of the executed continuous action dims (None under 3 steps).
     """
 
     success: bool
@@ -171,6 +178,7 @@ class EpisodeOutcome:
     reason: str
     instruction: str
     video_THWC: np.ndarray | None = None
+    jerk: float | None = None
 
 
 # -- the adapter interface ----------------------------------------------------------------------------
@@ -291,11 +299,12 @@ def _prepare_action(spec: EnvSpec, action_A: np.ndarray) -> np.ndarray:
     return action_A
 
 
-def _check_chunk(spec: EnvSpec, chunk_KA: np.ndarray, episode_id: str) -> np.ndarray:
+def _check_chunk(spec: EnvSpec, chunk_KA: np.ndarray, episode_id: str, min_steps: int) -> np.ndarray:
     chunk_KA = np.asarray(chunk_KA, dtype=np.float64)
-    if chunk_KA.ndim != 2 or chunk_KA.shape[1] != spec.action_dim or chunk_KA.shape[0] < spec.exec_steps:
+    if chunk_KA.ndim != 2 or chunk_KA.shape[1] != spec.action_dim or chunk_KA.shape[0] < min_steps:
         raise ValueError(f"episode {episode_id}: policy returned actions of shape {chunk_KA.shape}; expected "
-                         f"(K >= exec_steps={spec.exec_steps}, action_dim={spec.action_dim})")
+                         f"(K >= {min_steps} (exec_steps={spec.exec_steps} plus the control delay), "
+                         f"action_dim={spec.action_dim})")
     if not np.isfinite(chunk_KA).all():
         raise ValueError(f"episode {episode_id}: policy returned non-finite actions")
     return chunk_KA
@@ -311,14 +320,21 @@ def run_episode(
     act: Callable[[PolicyRequest], np.ndarray],
     record_video: bool = False,
     video_stride: int = 1,
+    control: ControlConfig | None = None,
 ) -> EpisodeOutcome:
     """Runs one episode of ``env`` under its spec's protocol, asking ``act`` for each action chunk.
 
     Frame t is the observation after t policy steps (frame 0 follows the settling steps).  A decision at t
     sends frames (t - past_offset clamped to 0, t); the env renders only those frames (and every
-    ``video_stride``-th frame when recording a video).
+    ``video_stride``-th frame when recording a video).  ``control`` (default: ``sync``) says how chunks are
+    executed (:class:`vjepa_wam.control.ChunkExecutor`): with an inference delay of d steps, ``act`` is called
+    with the observation of step t and its chunk takes over at step t + d, the previous plan running meanwhile
+    (the simulator does not wait, except for the first chunk).
     """
     spec = env.spec
+    executor = ChunkExecutor(control or ControlConfig(), spec.exec_steps, spec.fps)
+    decisions = executor.request_steps(spec.max_steps)
+    needed = {*decisions, *(max(d - spec.past_offset, 0) for d in decisions)}
     obs = env.reset(seed=episode.seed, init_state=episode.init_state,
                     render=spec.settle_steps == 0)
     for i in range(spec.settle_steps):
@@ -326,31 +342,40 @@ def run_episode(
     assert obs is not None, "the env returned no observation for the first frame"
     frames: dict[int, dict[str, np.ndarray]] = {0: obs.images}
     video = [_video_frame(obs, spec.cameras)] if record_video else []
-    t = 0
-    while t < spec.max_steps:
-        past = frames[max(t - spec.past_offset, 0)]
-        request = PolicyRequest(
-            frames={c: np.stack([past[c], obs.images[c]]) for c in spec.cameras},
-            state=np.asarray(obs.state, dtype=np.float32), instruction=obs.instruction, episode_id=episode.episode_id)
-        chunk_KA = _check_chunk(spec, act(request), episode.episode_id)
-        n_exec = min(spec.exec_steps, spec.max_steps - t)
-        next_decision = t + n_exec
-        # frames of the next decision; none after the last chunk
-        needed = {next_decision, next_decision - spec.past_offset} if next_decision < spec.max_steps else set()
-        frames = {k: v for k, v in frames.items() if k >= next_decision - spec.past_offset}
-        for j in range(n_exec):
-            t += 1
-            want_video = record_video and t % video_stride == 0
-            step_obs, success = env.step(_prepare_action(spec, chunk_KA[j]), render=t in needed or want_video)
-            if step_obs is not None:
-                obs = step_obs
-                if t in needed:
-                    frames[t] = step_obs.images
-                if want_video:
-                    video.append(_video_frame(step_obs, spec.cameras))
-            if success:
-                return EpisodeOutcome(True, t, "", obs.instruction, np.stack(video) if video else None)
-    return EpisodeOutcome(False, t, "max_steps", obs.instruction, np.stack(video) if video else None)
+    executed: list[np.ndarray] = []
+    pending_KA: np.ndarray | None = None
+    t, success = 0, False
+    while t < spec.max_steps and not success:
+        if pending_KA is not None and t == executor.takeover_step():  # the simulated delay is exact
+            executor.receive(pending_KA, t)
+            pending_KA = None
+        if executor.due(t):
+            past = frames[max(t - spec.past_offset, 0)]
+            request = PolicyRequest(
+                frames={c: np.stack([past[c], obs.images[c]]) for c in spec.cameras},
+                state=np.asarray(obs.state, dtype=np.float32), instruction=obs.instruction,
+                episode_id=episode.episode_id, prefix=executor.prefix(t))
+            pending_KA = _check_chunk(spec, act(request), episode.episode_id, executor.min_chunk)
+            executor.sent(t)
+            frames = {k: v for k, v in frames.items() if k >= t + executor.horizon - spec.past_offset}
+            if executor.takeover_step() == t:  # sync, and the first chunk: the world waits
+                executor.receive(pending_KA, t)
+                pending_KA = None
+        action_A = _prepare_action(spec, executor.action(t))
+        executed.append(action_A)
+        t += 1
+        want_video = record_video and t % video_stride == 0
+        step_obs, success = env.step(action_A, render=t in needed or want_video)
+        if step_obs is not None:
+            obs = step_obs
+            if t in needed:
+                frames[t] = step_obs.images
+            if want_video:
+                video.append(_video_frame(step_obs, spec.cameras))
+    gripper = spec.gripper_index % spec.action_dim if spec.binarize_gripper else None
+    continuous = [i for i in range(spec.action_dim) if i != gripper]  # a binary command's flips are not jerk
+    return EpisodeOutcome(bool(success), t, "" if success else "max_steps", obs.instruction,
+                          np.stack(video) if video else None, action_jerk(np.stack(executed)[:, continuous]))
 
 
 # -- small shared helpers --------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ CLI::
 
     python -m vjepa_wam.sim.evaluate run --suite libero_spatial --policy my.module:factory \
         --policy-kwargs '{"ckpt": "last.ckpt"}' --num-workers 4 --out results/libero_spatial.jsonl
+    python -m vjepa_wam.sim.evaluate run --suite demo --policy ... --control '{"mode": "rtc", "delay_steps": 4}' ...
     python -m vjepa_wam.sim.evaluate merge results/shard-*.jsonl --out results/tables.json
 """
 
@@ -35,11 +36,12 @@ from typing import Any
 
 import numpy as np
 
+from vjepa_wam.control.config import ActionPrefix, ControlConfig
 from vjepa_wam.sim.base import EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
 from vjepa_wam.sim.worker import WorkerDied, WorkerProcess
 
 RESULT_KEYS = ("episode_id", "suite", "task", "category", "seed", "init_state", "instruction", "success", "steps",
-               "seconds", "failure_reason")
+               "seconds", "failure_reason", "jerk")
 VIDEO_FPS = 10
 
 
@@ -74,8 +76,10 @@ def append_result(path: Path, record: Mapping[str, Any]) -> None:
 # -- tables --------------------------------------------------------------------------------------------
 def _rate(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     successes = sum(bool(r["success"]) for r in records)
+    jerks = [r["jerk"] for r in records if r.get("jerk") is not None]
     return {"episodes": len(records), "successes": successes,
-            "success_rate": successes / len(records) if records else 0.0}
+            "success_rate": successes / len(records) if records else 0.0,
+            "jerk": float(np.mean(jerks)) if jerks else None}
 
 
 def _group(records: Iterable[Mapping[str, Any]], key: Any) -> dict[str, list[Mapping[str, Any]]]:
@@ -188,11 +192,11 @@ def _pick(queue: deque[EpisodeSpec], env_key: str) -> EpisodeSpec:
 
 
 def _record(episode: EpisodeSpec, success: bool, steps: int, seconds: float, reason: str,
-            instruction: str = "") -> dict[str, Any]:
+            instruction: str = "", jerk: float | None = None) -> dict[str, Any]:
     return {"episode_id": episode.episode_id, "suite": episode.suite, "task": episode.task,
             "category": episode.category, "seed": episode.seed, "init_state": episode.init_state,
             "instruction": instruction, "success": bool(success), "steps": int(steps), "seconds": round(seconds, 3),
-            "failure_reason": "" if success else reason}
+            "failure_reason": "" if success else reason, "jerk": jerk}
 
 
 def _gather(slots: list[_Slot], batch_window_s: float) -> list[tuple[_Slot, dict[str, Any] | None, str]]:
@@ -234,8 +238,9 @@ class _Evaluation:
     """State of one :func:`run_evaluation` call (kept small so each step is a short method)."""
 
     def __init__(self, target: str, env_kwargs: Mapping[str, Any], out: Path, timeout_s: float,
-                 video_ids: set[str], video_dir: Path) -> None:
+                 video_ids: set[str], video_dir: Path, control: ControlConfig) -> None:
         self.target, self.env_kwargs, self.out, self.timeout_s = target, dict(env_kwargs), out, timeout_s
+        self.control = control
         self.video_ids, self.video_dir = video_ids, video_dir
         self.videos: dict[str, np.ndarray] = {}
 
@@ -246,7 +251,7 @@ class _Evaluation:
             slot.worker.start()  # first episode, or a replacement after a crash or timeout
         self.send(slot, {"cmd": "episode", "target": self.target, "env_kwargs": self.env_kwargs,
                          "episode": episode.to_dict(), "record_video": episode.episode_id in self.video_ids,
-                         "video_fps": VIDEO_FPS})
+                         "video_fps": VIDEO_FPS, "control": self.control.to_dict()})
 
     def send(self, slot: _Slot, message: Mapping[str, Any]) -> None:
         try:
@@ -261,23 +266,27 @@ class _Evaluation:
         slot.env_key = ""
         self.finish(slot, success=False, steps=0, reason=reason)
 
-    def finish(self, slot: _Slot, success: bool, steps: int, reason: str, instruction: str = "") -> None:
+    def finish(self, slot: _Slot, success: bool, steps: int, reason: str, instruction: str = "",
+               jerk: float | None = None) -> None:
         assert slot.episode is not None
         append_result(self.out, _record(slot.episode, success, steps, time.monotonic() - slot.started, reason,
-                                        instruction))
+                                        instruction, jerk))
         slot.episode = None
 
     def handle(self, slot: _Slot, message: dict[str, Any], requests: list[tuple[_Slot, PolicyRequest]]) -> None:
         assert slot.episode is not None
         kind = message.get("type")
         if kind == "request":
+            prefix = message.get("prefix")
             requests.append((slot, PolicyRequest(frames=message["frames"], state=message["state"],
                                                  instruction=message["instruction"],
-                                                 episode_id=slot.episode.episode_id)))
+                                                 episode_id=slot.episode.episode_id,
+                                                 prefix=None if prefix is None else ActionPrefix.from_dict(prefix))))
         elif kind == "result":
             if message.get("video") is not None:
                 self.save_video(slot.episode.episode_id, message["video"])
-            self.finish(slot, message["success"], message["steps"], message["reason"], message["instruction"])
+            self.finish(slot, message["success"], message["steps"], message["reason"], message["instruction"],
+                        message.get("jerk"))
         elif kind == "error":
             slot.env_key = ""
             self.finish(slot, False, 0, "episode error: " + message["error"].strip().splitlines()[-1][-300:])
@@ -333,6 +342,7 @@ def run_evaluation(
     python: str | None = None,
     video_episodes: int = 0,
     batch_window_s: float = 1.0,
+    control: ControlConfig | None = None,
 ) -> EvalSummary:
     """Evaluates ``policy`` on ``episodes`` of suite ``env_name`` with ``num_workers`` simulator processes.
 
@@ -347,6 +357,7 @@ def run_evaluation(
         python: interpreter for the workers (None: this one).
         video_episodes: record videos of the first this many requested episodes.
         batch_window_s: how long a round waits for slower workers once one has answered.
+        control: how the workers execute the chunks (``vjepa_wam.control.ControlConfig``; None: ``sync``).
     """
     start = time.monotonic()
     ids = [e.episode_id for e in episodes]
@@ -358,7 +369,8 @@ def run_evaluation(
     done = {r["episode_id"] for r in read_results(out)}
     queue = deque(e for e in episodes if e.episode_id not in done)
     state = _Evaluation(env_entry(env_name).target, env_kwargs or {}, out, timeout_s,
-                        {e.episode_id for e in episodes[:video_episodes]}, out.parent / "videos")
+                        {e.episode_id for e in episodes[:video_episodes]}, out.parent / "videos",
+                        control or ControlConfig())
     slots = [_Slot(WorkerProcess(python, out.parent / "workers" / f"worker-{i}.log"))
              for i in range(max(1, min(num_workers, len(queue))))] if queue else []
     try:
@@ -408,6 +420,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--timeout", type=float, default=600.0, help="seconds a worker may take per reply")
     run.add_argument("--python", default=None, help="interpreter for the workers (default: this one)")
     run.add_argument("--video-episodes", type=int, default=0, help="record videos of the first N episodes")
+    run.add_argument("--control", type=_json_arg, default={},
+                     help='chunk execution (vjepa_wam.control.ControlConfig), e.g. \'{"mode": "rtc", "latency_ms": '
+                          '178}\': mode sync|sync_te|async|async_te|rtc, delay_steps, latency_ms, control_hz, '
+                          'ensemble_decay, one_euro {min_cutoff, beta, d_cutoff}, max_guidance')
     merge = sub.add_parser("merge", help="merge result JSONL files (shards) into tables")
     merge.add_argument("files", nargs="+", help="results JSONL files")
     merge.add_argument("--out", default=None, help="write the tables JSON here (default: print)")
@@ -422,9 +438,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         index, count = parse_shard(args.shard)
         episodes = shard_episodes(list_episodes(args.suite, args.tasks, args.episodes_per_task, **args.suite_kwargs),
                                   index, count)
+        control = ControlConfig.from_dict(args.control)
         policy = load_policy(args.policy, args.policy_kwargs)
         summary = run_evaluation(args.suite, args.env_kwargs, episodes, policy, args.num_workers, args.out,
-                                 args.timeout, args.python, args.video_episodes)
+                                 args.timeout, args.python, args.video_episodes, control=control)
         tables = summary.tables
         args.out = str(Path(args.out).with_suffix(".tables.json"))
     text = json.dumps(tables, indent=2, sort_keys=True)

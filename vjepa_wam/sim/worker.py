@@ -6,10 +6,12 @@ nothing depends on unpickling numpy or torch objects across versions.  Messages 
 pickles (protocol 4) on the worker's stdin/stdout; inside the worker, file descriptor 1 is pointed at
 stderr first so prints from simulator libraries cannot corrupt the stream.
 
-Parent -> worker: ``{"cmd": "episode", "target", "env_kwargs", "episode", "record_video", "video_fps"}``,
-``{"cmd": "actions", "actions": (K, A)}``, ``{"cmd": "close"}``.
-Worker -> parent: ``{"type": "request", "frames", "state", "instruction"}``, then finally
-``{"type": "result", "success", "steps", "reason", "instruction", "seconds", "video"}`` or
+Parent -> worker: ``{"cmd": "episode", "target", "env_kwargs", "episode", "record_video", "video_fps", "control"}``
+(``control``: a ``vjepa_wam.control.ControlConfig`` as a dict), ``{"cmd": "actions", "actions": (K, A)}``,
+``{"cmd": "close"}``.
+Worker -> parent: ``{"type": "request", "frames", "state", "instruction", "prefix"}`` (``prefix``: an
+``ActionPrefix`` as a dict, or None), then finally
+``{"type": "result", "success", "steps", "reason", "instruction", "seconds", "video", "jerk"}`` or
 ``{"type": "error", "error"}`` (the simulator or the episode loop raised, e.g. on a malformed action chunk;
 the worker drops its env and stays usable).
 """
@@ -127,7 +129,8 @@ class _Worker:
 
     def act(self, request: Any) -> np.ndarray:
         self.send({"type": "request", "frames": request.frames, "state": request.state,
-                   "instruction": request.instruction})
+                   "instruction": request.instruction,
+                   "prefix": None if request.prefix is None else request.prefix.to_dict()})
         reply = read_message(self.commands)
         if reply.get("cmd") == "close":
             raise _Closed
@@ -136,6 +139,7 @@ class _Worker:
         return reply["actions"]
 
     def run_one(self, message: Mapping[str, Any]) -> None:
+        from vjepa_wam.control import ControlConfig
         from vjepa_wam.sim.base import EpisodeSpec, run_episode
 
         start = time.monotonic()
@@ -144,7 +148,7 @@ class _Worker:
             env = self._env_for(message["target"], {**message["env_kwargs"], **episode.env_kwargs})
             stride = max(1, round(env.spec.fps / message.get("video_fps", env.spec.fps)))
             outcome = run_episode(env, episode, self.act, record_video=bool(message.get("record_video")),
-                                  video_stride=stride)
+                                  video_stride=stride, control=ControlConfig.from_dict(message.get("control")))
         except (EOFError, BrokenPipeError, _Closed):
             raise
         except Exception:  # noqa: BLE001 - any simulator error fails this episode, not the worker
@@ -153,7 +157,7 @@ class _Worker:
             return
         self.send({"type": "result", "success": outcome.success, "steps": outcome.steps, "reason": outcome.reason,
                    "instruction": outcome.instruction, "seconds": time.monotonic() - start,
-                   "video": outcome.video_THWC})
+                   "video": outcome.video_THWC, "jerk": outcome.jerk})
 
     def serve(self) -> None:
         try:
