@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
+.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render control-sweep clean
 
 venv: $(STAMP)
 
@@ -66,6 +66,10 @@ bench-rollout: $(STAMP)
 
 bench-render: $(STAMP)
 	$(PY) benchmarks/render.py
+
+CKPT ?=
+control-sweep: $(STAMP)
+	$(PY) -m benchmarks.control $(if $(strip $(CKPT)),--ckpt $(CKPT))
 
 clean:
 	rm -rf runs results .pytest_cache

@@ -60,6 +60,29 @@ def test_the_trained_policy_draws_the_same_noise_for_an_episode_in_any_batch(dem
     assert np.abs(reseeded - first[0]).max() > 1e-3  # another noise seed re-rolls the episode
 
 
+def test_the_trained_policy_samples_rtc_chunks_that_hold_the_running_plan(demo_run):
+    import numpy as np
+
+    from vjepa_wam.control import ActionPrefix
+    from vjepa_wam.policy import WAMPolicy
+    from vjepa_wam.sim.base import PolicyRequest
+
+    (checkpoint,) = (demo_run[0] / "runs").glob("demo/version_0/checkpoints/last.ckpt")
+    rng = np.random.default_rng(1)
+    frames = {"agentview": rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)}
+    state = rng.normal(size=8).astype(np.float32)
+
+    def act(prefix=None, episode="demo/red/1000000"):
+        request = PolicyRequest(frames, state, "reach the red cube", episode, prefix=prefix)
+        return WAMPolicy.from_checkpoint(str(checkpoint)).act([request])[0]
+
+    plain, running = act(), act(episode="demo/green/1000001")  # another episode's noise: another plan
+    assert np.abs(plain - running).max() > 1e-3
+    np.testing.assert_array_equal(act(ActionPrefix(running[4:], frozen_steps=0, max_guidance=0.0)), plain)
+    held = act(ActionPrefix(running[4:], frozen_steps=3, max_guidance=5.0))
+    np.testing.assert_allclose(held[:3], running[4:7], atol=1e-5)  # the frozen rows, through (de)normalization
+
+
 def test_demonstrations_of_another_task_layout_are_refused(demo_data, tmp_path):
     from vjepa_wam.sim.demo import task_layout
 
