@@ -121,7 +121,7 @@ def table(rows: Sequence[dict], modes: Sequence[str], delays: Sequence[int]) -> 
 def write_docs_table(text: str, header: str) -> None:
     """Replaces the table between the markers of docs/control.md (the prose around it is kept)."""
     page = DOCS.read_text()
-    pattern = re.compile(re.escape(TABLE_BEGIN) + ".*?" + re.escape(TABLE_END), re.S)
+    pattern = re.compile(re.escape(TABLE_BEGIN) + ".*?" + re.escape(TABLE_END), re.DOTALL)
     if not pattern.search(page):
         raise ValueError(f"{DOCS} has no {TABLE_BEGIN} ... {TABLE_END} block to rewrite")
     block = f"{TABLE_BEGIN}\n{header}\n\n{text}\n{TABLE_END}"
