@@ -174,17 +174,24 @@ def decision_flops(model, text_tokens: int, steps: int = 10, vit: ViTShape | Non
     return parts
 
 
+def setup_decision_flops(setup, steps: int = 10) -> dict[str, int]:
+    """:func:`decision_flops` of a :class:`benchmarks.setup.Setup` (its configs use V-JEPA encoders: ``vit.arch``)."""
+    arch = setup.encoder.vit.arch
+    vit = ViTShape(arch.depth, arch.dim, int(arch.dim * arch.mlp_ratio), 3 * arch.tubelet_size * arch.patch_size**2)
+    return decision_flops(setup.model, setup.config.text_tokens, steps, vit)
+
+
 def main() -> None:
     import sys
     from pathlib import Path
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from benchmarks.latency import REFERENCE, build_setup
+    from benchmarks.setup import REFERENCE, build_setup
 
     setup = build_setup(REFERENCE, "meta")
     counted, _ = count_flops(setup.reference_call())
     print(f"reference three-view 256 px decision: {counted / 1e12:.3f} TFLOP counted on the meta device")
-    for part, value in setup.analytic_flops().items():
+    for part, value in setup_decision_flops(setup).items():
         print(f"  closed form {part:9s} {value / 1e12:.3f} TFLOP")
 
 

@@ -29,7 +29,9 @@ def _print_config(capsys, *configs: str) -> str:
 @pytest.mark.parametrize("config", FULL)
 def test_reference_config_parses(capsys, config):
     out = _print_config(capsys, config)
-    assert "class_path: vjepa_wam.modules." in out and "class_path: vjepa_wam.data." in out
+    assert "class_path: vjepa_wam.modules." in out
+    # the tiny configs' datamodule writes its own dataset with the converter tools (data_prep.tiny)
+    assert "class_path: vjepa_wam.data." in out or "class_path: data_prep.tiny.TinySyntheticDataModule" in out
 
 
 @pytest.mark.parametrize("fragment", FRAGMENTS)

@@ -41,7 +41,7 @@ def test_demo_pipeline_writes_a_valid_eval_json(demo_run):
 def test_the_trained_policy_draws_the_same_noise_for_an_episode_in_any_batch(demo_run):
     import numpy as np
 
-    from vjepa_wam.policy import WAMPolicy
+    from vjepa_wam.modules.world_action_training import load_rollout_policy
     from vjepa_wam.sim.base import PolicyRequest
 
     (checkpoint,) = (demo_run[0] / "runs").glob("demo/version_0/checkpoints/last.ckpt")
@@ -52,11 +52,11 @@ def test_the_trained_policy_draws_the_same_noise_for_an_episode_in_any_batch(dem
         return PolicyRequest({"agentview": frames}, rng.normal(size=8).astype(np.float32), instruction, episode_id)
 
     a, b = request("demo/red/1000000", "reach the red cube"), request("demo/green/1000001", "reach the green cube")
-    first = WAMPolicy.from_checkpoint(str(checkpoint)).act([a, b])
-    swapped = WAMPolicy.from_checkpoint(str(checkpoint)).act([b, a])
+    first = load_rollout_policy(str(checkpoint)).act([a, b])
+    swapped = load_rollout_policy(str(checkpoint)).act([b, a])
     np.testing.assert_allclose(first[0], swapped[1], atol=1e-5)
     np.testing.assert_allclose(first[1], swapped[0], atol=1e-5)
-    (reseeded,) = WAMPolicy.from_checkpoint(str(checkpoint), noise_seed=1).act([a])
+    (reseeded,) = load_rollout_policy(str(checkpoint), noise_seed=1).act([a])
     assert np.abs(reseeded - first[0]).max() > 1e-3  # another noise seed re-rolls the episode
 
 

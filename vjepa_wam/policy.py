@@ -77,13 +77,6 @@ class WAMPolicy:
     def from_module(cls, module, noise_seed: int | None = 0) -> WAMPolicy:
         return cls(module, noise_seed=noise_seed)
 
-    @classmethod
-    def from_checkpoint(cls, path: str, device: str = "cpu", noise_seed: int | None = 0) -> WAMPolicy:
-        from vjepa_wam.modules import WorldActionTraining
-
-        module = WorldActionTraining.load_from_checkpoint(path, map_location=device)
-        return cls(module.eval(), device, noise_seed)
-
     def _text(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         missing = [p for p in dict.fromkeys(prompts) if p not in self._text_cache]
         if missing:

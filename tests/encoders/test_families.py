@@ -10,7 +10,7 @@ from tests.encoders.common import randomize, tiny_clip
 from vjepa_wam.encoders import build_encoder, encoder_entry
 from vjepa_wam.encoders.internvideo import rotate_half
 from vjepa_wam.encoders.vjepa import VJEPA2HFEncoder
-from vjepa_wam.models.rope import apply_rope_3d, grid_coords
+from vjepa_wam.nn.rope import apply_rope_3d, grid_coords
 
 
 def _to_hf_keys(native: dict[str, torch.Tensor], dim: int) -> dict[str, torch.Tensor]:

@@ -16,7 +16,6 @@ _LAZY = {
     "SampleSpec": "vjepa_wam.data.samples",
     "Episode": "vjepa_wam.data.shards",
     "TextTokenCache": "vjepa_wam.data.latent_cache",
-    "TinySyntheticDataModule": "vjepa_wam.data.synthetic",
 }
 
 __all__ = [
@@ -26,7 +25,6 @@ __all__ = [
     "PretrainDataModule",
     "SampleSpec",
     "TextTokenCache",
-    "TinySyntheticDataModule",
     "WAMDataModule",
 ]
 

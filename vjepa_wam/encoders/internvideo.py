@@ -33,7 +33,7 @@ from vjepa_wam.encoders import checkpoints as ckpt
 from vjepa_wam.encoders.base import FrozenEncoder, PreprocessContract, TubeletEncoder
 from vjepa_wam.encoders.registry import Builder, EncoderEntry, register_encoder, unknown_options
 from vjepa_wam.encoders.vjepa import IMAGENET_MEAN, IMAGENET_STD, MLP, PatchEmbed3D
-from vjepa_wam.models.layers import merge_heads, split_heads
+from vjepa_wam.nn.attention import merge_heads, split_heads
 
 
 # -- InternVideo3 ---------------------------------------------------------------------------------------

@@ -29,8 +29,8 @@ from torch import nn
 from vjepa_wam.encoders import checkpoints as ckpt
 from vjepa_wam.encoders.base import FrozenEncoder, PreprocessContract
 from vjepa_wam.encoders.registry import Builder, EncoderEntry, register_encoder, unknown_options
-from vjepa_wam.models.layers import merge_heads, split_heads
-from vjepa_wam.models.rope import apply_rope_3d, grid_coords
+from vjepa_wam.nn.attention import merge_heads, split_heads
+from vjepa_wam.nn.rope import apply_rope_3d, grid_coords
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -87,7 +87,7 @@ class PatchEmbed3D(nn.Module):
 
 
 class RoPEAttention(nn.Module):
-    """Self-attention with 3D RoPE on queries and keys (``vjepa_wam.models.rope``)."""
+    """Self-attention with 3D RoPE on queries and keys (``vjepa_wam.nn.rope``)."""
 
     def __init__(self, dim: int, heads: int, pairing: str) -> None:
         super().__init__()

@@ -19,7 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights, merge_heads, split_heads
+from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights
+from vjepa_wam.nn.attention import merge_heads, split_heads
 from vjepa_wam.models.predictor import Interface
 
 

@@ -50,7 +50,7 @@ from vjepa_wam.encoders.base import FrozenEncoder
 from vjepa_wam.models.action_expert import ActionExpert, ExpertBlock, rms_norm, timestep_embedding
 from vjepa_wam.models.layers import CrossAttention
 from vjepa_wam.models.predictor import FuturePredictor, PredictorBlock
-from vjepa_wam.models.rope import grid_coords, rope_slice_dim
+from vjepa_wam.nn.rope import grid_coords, rope_slice_dim
 from vjepa_wam.models.wam import WorldActionModel
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}

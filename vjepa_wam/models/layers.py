@@ -10,20 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-def split_heads(x_BNX: torch.Tensor, heads: int) -> torch.Tensor:
-    """(B, N, h*d) -> (B, h, N, d)."""
-    return x_BNX.unflatten(-1, (heads, -1)).transpose(1, 2)
-
-
-def merge_heads(x_BhNd: torch.Tensor) -> torch.Tensor:
-    """(B, h, N, d) -> (B, N, h*d)."""
-    return x_BhNd.transpose(1, 2).flatten(2)
-
-
-def key_padding_bias(mask_BL: torch.Tensor | None) -> torch.Tensor | None:
-    """Boolean key-padding mask (True = attend) shaped for SDPA: (B, 1, 1, L)."""
-    return None if mask_BL is None else mask_BL[:, None, None, :]
+from vjepa_wam.nn.attention import key_padding_bias, merge_heads, split_heads
 
 
 class CrossAttention(nn.Module):

@@ -25,8 +25,9 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
-from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights, merge_heads, split_heads
-from vjepa_wam.models.rope import apply_rope, grid_coords, rope_tables, view_index
+from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights
+from vjepa_wam.nn.attention import merge_heads, split_heads
+from vjepa_wam.nn.rope import apply_rope, grid_coords, rope_tables, view_index
 
 Interface = list[tuple[torch.Tensor, torch.Tensor]]  # per layer: (K_BhNcd with RoPE, V_BhNcd)
 

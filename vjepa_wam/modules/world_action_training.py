@@ -14,6 +14,7 @@ from vjepa_wam import constants as K
 from vjepa_wam.models.action_expert import ActionExpertConfig
 from vjepa_wam.models.wam import WorldActionModel
 from vjepa_wam.modules.base import CKPT_KEY, StageModule
+from vjepa_wam.policy import WAMPolicy
 
 
 class WorldActionTraining(StageModule):
@@ -137,6 +138,11 @@ class WorldActionTraining(StageModule):
     def rollout_policy(self, noise_seed: int | None = 0):
         """The trainer-side policy for simulator rollouts (``vjepa_wam.policy.WAMPolicy``; ``noise_seed`` seeds its
         per-episode flow noise, None: torch's global generator)."""
-        from vjepa_wam.policy import WAMPolicy
-
         return WAMPolicy.from_module(self, noise_seed=noise_seed)
+
+
+def load_rollout_policy(path: str, device: str = "cpu", noise_seed: int | None = 0) -> WAMPolicy:
+    """The rollout policy of a :class:`WorldActionTraining` checkpoint, in eval mode on ``device``
+    (``noise_seed`` as in :meth:`WorldActionTraining.rollout_policy`)."""
+    module = WorldActionTraining.load_from_checkpoint(path, map_location=device)
+    return WAMPolicy(module.eval(), device, noise_seed)

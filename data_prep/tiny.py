@@ -1,13 +1,15 @@
 """A datamodule over a tiny synthetic LIBERO-layout dataset that writes itself on first use.
 
-``prepare_data`` runs the project's own pipeline (``data_prep.synthetic.prepare_tiny_libero``: original-layout
+``prepare_data`` runs the project's own pipeline (:func:`data_prep.synthetic.prepare_tiny_libero`: original-layout
 LIBERO HDF5 -> shards -> stats -> text embeddings -> latent cache) when ``root`` holds no manifest, so the tiny
 configs (``configs/tiny/``) train from a fresh clone with nothing downloaded.  Everything after that is the real
-:class:`~vjepa_wam.data.datamodules.WAMDataModule`.
+:class:`~vjepa_wam.data.datamodules.WAMDataModule`.  It lives with the converter tools it runs: ``vjepa_wam``
+imports nothing of ``data_prep``.
 """
 
 from __future__ import annotations
 
+from data_prep.synthetic import prepare_tiny_libero
 from vjepa_wam.data.datamodules import WAMDataModule
 
 
@@ -33,8 +35,6 @@ class TinySyntheticDataModule(WAMDataModule):
     def prepare_data(self) -> None:
         if (self.root / "manifest.json").is_file():
             return
-        from data_prep.synthetic import prepare_tiny_libero
-
         prepare_tiny_libero(
             self.root.parent, encoder=self.encoder, text_encoder=self.text_encoder, chunk=self.spec.chunk or 8,
             stride=self.spec.decision_stride, **self.synthetic,
