@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
 import platform
-import tempfile
 from pathlib import Path
+
+from vjepa_wam.io import write_json_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -34,9 +34,4 @@ def write_json(name: str, payload: dict, directory: Path | None = None) -> Path:
     directory = Path(directory or RESULTS)
     directory.mkdir(parents=True, exist_ok=True)
     path = directory / name
-    fd, tmp = tempfile.mkstemp(dir=directory, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-        f.write("\n")
-    os.replace(tmp, path)
-    return path
+    return write_json_atomic(path, payload, indent=2, sort_keys=False)

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from vjepa_wam.io import atomic_path, write_json_atomic
+
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}  # view -> LIBERO HDF5 key
 _ENVS: dict[tuple, Any] = {}  # one simulator per process and configuration
 
@@ -100,8 +102,7 @@ def _run_seeds(args: tuple[list[int], tuple[str, ...], int, int, bool, float]) -
 def _write_file(path: Path, instruction: str, demos: list[dict[str, Any]], env_args: dict[str, Any]) -> None:
     import h5py
 
-    temp = path.with_suffix(f".tmp{os.getpid()}")
-    with h5py.File(temp, "w") as handle:
+    with atomic_path(path) as temp, h5py.File(temp, "w") as handle:
         data = handle.create_group("data")
         data.attrs["problem_info"] = json.dumps({"language_instruction": instruction, "problem_name": "demo_reach"})
         data.attrs["env_name"] = "vjepa_wam.sim.demo:DemoEnv"
@@ -122,7 +123,6 @@ def _write_file(path: Path, instruction: str, demos: list[dict[str, Any]], env_a
                 obs.create_dataset(CAMERA_KEYS[camera], data=frames, compression="gzip", compression_opts=1)
             for key in ("ee_states", "gripper_states", "joint_states"):
                 obs.create_dataset(key, data=demo[key].astype(np.float64))
-    os.replace(temp, path)
 
 
 def generate_demos(
@@ -148,7 +148,6 @@ def generate_demos(
     for camera in cameras:
         if camera not in CAMERA_KEYS:
             raise ValueError(f"unknown demo camera {camera!r}; expected some of {list(CAMERA_KEYS)}")
-    from vjepa_wam.data.shards import write_json_atomic
     from vjepa_wam.sim.demo import task_layout
     from vjepa_wam.sim.worker import select_gl_backend
 

@@ -29,9 +29,9 @@ from vjepa_wam.data.shards import (
     json_bytes,
     load_manifest,
     npy_bytes,
-    write_json_atomic,
     write_tar_atomic,
 )
+from vjepa_wam.io import write_json_atomic
 
 SHARD_PATTERN = "latents-{:06d}.tar"
 

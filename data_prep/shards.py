@@ -33,9 +33,9 @@ from vjepa_wam.data.shards import (
     Episode,
     encode_episode,
     sha256_file,
-    write_json_atomic,
     write_tar_atomic,
 )
+from vjepa_wam.io import write_json_atomic
 
 SHARD_PATTERN = "episodes-{:06d}.tar"
 

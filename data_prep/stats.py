@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from vjepa_wam.data.shards import ACTIONS, STATE, iter_records, load_manifest, npy_load, write_json_atomic
+from vjepa_wam.data.shards import ACTIONS, STATE, iter_records, load_manifest, npy_load
+from vjepa_wam.io import write_json_atomic
 
 STATS_FILE = "stats.json"
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vjepa_wam.io import write_video
+
 # codec -> (PyAV encoder, pixel format, encoder options)
 VIDEO_CODECS = {
     "h264": ("libx264", "yuv420p", {"crf": "10", "g": "8"}),
@@ -110,24 +112,13 @@ def write_libero_hdf5(
 
 
 # -- MP4 ------------------------------------------------------------------------------------------------
-def write_mp4(path: str | Path, frames_THWC: np.ndarray, fps: float, codec: str = "h264") -> Path:
-    """Encode uint8 RGB frames into an MP4 with PyAV (pts = frame index, time base 1/fps)."""
-    import av
-
+def _write_preset_video(path: Path, frames_THWC: np.ndarray, fps: float, codec: str) -> None:
+    """An MP4 in one of :data:`VIDEO_CODECS`' presets (the parent directory created)."""
     if codec not in VIDEO_CODECS:
         raise ValueError(f"unknown video codec {codec!r}; expected one of {sorted(VIDEO_CODECS)}")
-    name, pix_fmt, options = VIDEO_CODECS[codec]
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its whole configuration otherwise
-    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), mode="w") as container:
-        stream = container.add_stream(name, rate=round(fps))
-        stream.width, stream.height, stream.pix_fmt = frames_THWC.shape[2], frames_THWC.shape[1], pix_fmt
-        stream.options = dict(options)
-        for frame_HWC in frames_THWC:
-            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame_HWC), format="rgb24")))
-        container.mux(stream.encode(None))
-    return path
+    write_video(path, frames_THWC, fps, *VIDEO_CODECS[codec])
 
 
 # -- LeRobot ----------------------------------------------------------------------------------------------
@@ -295,7 +286,7 @@ def _write_v21(root: Path, spec: LeRobotSpec) -> None:
         data_path.parent.mkdir(parents=True, exist_ok=True)
         pq.write_table(_to_arrow(cols), data_path)
         for key, frames in _frames_for(spec, ep).items():
-            write_mp4(root / f"videos/chunk-000/{key}/episode_{ep:06d}.mp4", frames, spec.fps, spec.codec)
+            _write_preset_video(root / f"videos/chunk-000/{key}/episode_{ep:06d}.mp4", frames, spec.fps, spec.codec)
     (root / "meta" / "episodes.jsonl").write_text("".join(lines))
 
 
@@ -345,7 +336,7 @@ def _write_v30_file(root: Path, spec: LeRobotSpec, file_index: int, start: int, 
     pq.write_table(_to_arrow(_concat_tables(tables)), data_path)
     for key, frames in video_frames.items():
         video = root / f"videos/{key}/chunk-000/file-{file_index:03d}.mp4"
-        write_mp4(video, np.concatenate(frames), spec.fps, spec.codec)
+        _write_preset_video(video, np.concatenate(frames), spec.fps, spec.codec)
     return start
 
 

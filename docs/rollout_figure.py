@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 
 import av
 import numpy as np
 from PIL import Image, ImageDraw
+
+from vjepa_wam.io import atomic_path
 
 CAPTION_PX = 14
 
@@ -54,9 +55,8 @@ def main() -> None:
     for row in rows:
         sheet.paste(row, (0, y))
         y += row.height
-    tmp = args.out.with_suffix(".tmp.png")
-    sheet.save(tmp)
-    os.replace(tmp, args.out)
+    with atomic_path(args.out) as tmp:
+        sheet.save(tmp, format="PNG")
     print(f"{len(rows)} episodes -> {args.out}")
 
 

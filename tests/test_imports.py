@@ -17,6 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("vjepa_wam", "data_prep", "benchmarks")
+BOTTOM = ("vjepa_wam.nn", "vjepa_wam.io")  # import nothing of the project
 
 
 def project_modules(root: Path) -> dict[str, Path]:
@@ -99,8 +100,9 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
     bad = []
     for module, targets in sorted(graph.items()):
         for target in sorted(targets):
-            if _in(module, "vjepa_wam.nn") and not _in(target, "vjepa_wam.nn"):
-                bad.append(f"{module} -> {target}: vjepa_wam.nn is the bottom layer and imports nothing above it")
+            for bottom in BOTTOM:
+                if _in(module, bottom) and not _in(target, bottom):
+                    bad.append(f"{module} -> {target}: {bottom} is a bottom layer and imports nothing else of ours")
             bad.extend(
                 f"{module} -> {target}: {why}" for src, dst, why in rules if _in(module, src) and _in(target, dst)
             )

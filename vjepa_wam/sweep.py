@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vjepa_wam.demo import ENCODER, REPO, eval_json, prepare_data, run, train_and_evaluate
+from vjepa_wam.io import write_text_atomic
 
 ABLATIONS = {"full": "Full model", "context_only": "Context-only", "no_future_loss": "Future queries, no future loss"}
 ENCODER_COLUMNS = ["encoder", "family", "frozen_params_M", "latent_dim", "success_demo", "episodes",
@@ -56,18 +57,14 @@ def write_rows(path: Path, rows: list[dict], columns: list[str]) -> None:
     writer.writeheader()
     writer.writerows(rows)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".csv.tmp")
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, path)
+    write_text_atomic(path, buf.getvalue())
 
 
 def write_markdown(path: Path, rows: list[dict], columns: list[str], title: str) -> None:
     lines = [f"# {title}", "", f"Measured {time.strftime('%Y-%m-%d')}; one row per run (same data, recipe, budget, seed).",
              "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(str(r.get(c, "")) for c in columns) + " |" for r in rows]
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def final_scalar(runs: Path, tag: str) -> float | None:

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from vjepa_wam.data.shards import npy_bytes, npy_load
+from vjepa_wam.io import atomic_path, write_json_atomic
 
 LATENT_FORMAT = "vjepa_wam.latents/1"
 TEXT_FORMAT = "vjepa_wam.text/1"
@@ -179,8 +180,6 @@ def write_text_index(
     directory: Path, identity: dict, dim: int, tokens_LE: list[torch.Tensor], prompts: list[str]
 ) -> None:
     """Write ``tokens.npy`` and ``index.json`` for the given prompts (valid tokens only, in prompt order)."""
-    from vjepa_wam.data.shards import write_json_atomic
-
     directory.mkdir(parents=True, exist_ok=True)
     offsets, at = {}, 0
     for prompt, tokens in zip(prompts, tokens_LE):
@@ -189,10 +188,8 @@ def write_text_index(
     flat = (
         torch.cat([t.to(torch.bfloat16) for t in tokens_LE]) if tokens_LE else torch.zeros(0, dim, dtype=torch.bfloat16)
     )
-    tmp = directory / "tokens.npy.tmp"
-    with open(tmp, "wb") as f:
+    with atomic_path(directory / "tokens.npy") as tmp, open(tmp, "wb") as f:
         np.save(f, flat.view(torch.int16).numpy().view(np.uint16), allow_pickle=False)
-    tmp.replace(directory / "tokens.npy")
     write_json_atomic(
         directory / "index.json",
         {"format": TEXT_FORMAT, "identity": identity, "dim": dim, "dtype": "bfloat16", "prompts": offsets},

@@ -25,7 +25,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import re
 import tarfile
 import warnings
@@ -34,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from vjepa_wam.io import atomic_path, write_video
 
 EPISODE_FORMAT = "vjepa_wam.episodes/1"
 META, ACTIONS, STATE = "meta.json", "actions.npy", "state.npy"
@@ -87,14 +88,6 @@ def json_bytes(obj: object) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 
 
-def write_json_atomic(path: str | Path, obj: object) -> None:
-    """Pretty JSON written to a temp file and renamed into place (sorted keys: deterministic bytes)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, sort_keys=True, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
 # -- frame codecs -------------------------------------------------------------------------------------
 class FrameCodec:
     """Encodes a view's frames (T, H, W, 3) uint8 into one tar member and back."""
@@ -129,21 +122,10 @@ class Mp4Codec(FrameCodec):
         self.crf = crf
 
     def encode(self, frames_THWC: np.ndarray) -> bytes:
-        import av
-
-        t, h, w, _ = frames_THWC.shape
         buf = io.BytesIO()
-        with av.open(buf, mode="w", format="mp4") as container:
-            stream = container.add_stream("libx264", rate=20)
-            stream.width, stream.height, stream.pix_fmt = w, h, "yuv444p"
-            # single thread + fixed options: the bitstream is a function of the pixels only
-            stream.options = {"crf": str(self.crf), "preset": "medium", "threads": "1", "g": str(max(t, 1))}
-            stream.codec_context.thread_count = 1
-            for frame_HWC in frames_THWC:
-                container.mux(
-                    stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame_HWC), format="rgb24"))
-                )
-            container.mux(stream.encode(None))
+        # single thread + fixed options: the bitstream is a function of the pixels only
+        options = {"crf": str(self.crf), "preset": "medium", "threads": "1", "g": str(max(len(frames_THWC), 1))}
+        write_video(buf, frames_THWC, 20, "libx264", "yuv444p", options, threads=1)
         return buf.getvalue()
 
     def decode(self, data: bytes) -> np.ndarray:
@@ -250,16 +232,12 @@ def add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
 
 
 def write_tar_atomic(path: str | Path, members: Iterator[tuple[str, bytes]] | list[tuple[str, bytes]]) -> str:
-    """Write members to ``path`` through ``path.tmp`` + os.replace; returns the shard's sha256."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as tar:
-        for name, data in members:
-            add_member(tar, name, data)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    digest = sha256_file(tmp)
-    os.replace(tmp, path)
+    """Write members to ``path`` atomically (``vjepa_wam.io.atomic_path``); returns the shard's sha256."""
+    with atomic_path(path) as tmp:
+        with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as tar:
+            for name, data in members:
+                add_member(tar, name, data)
+        digest = sha256_file(tmp)
     return digest
 
 

@@ -10,12 +10,13 @@ projector); those are declared per family as skipped prefixes, never guessed.
 from __future__ import annotations
 
 import json
-import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from vjepa_wam.io import atomic_path
 
 SAFETENSORS_INDEXES = ("model.safetensors.index.json", "diffusion_pytorch_model.safetensors.index.json")
 SAFETENSORS_FILES = ("model.safetensors", "diffusion_pytorch_model.safetensors")
@@ -165,6 +166,5 @@ def is_hf_dir(path: Path, key: str = "model_type") -> bool:
 def atomic_save(obj: object, path: Path) -> None:
     """``torch.save`` through a temporary file and ``os.replace`` so readers never see a partial file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from vjepa_wam.io import write_video
 from vjepa_wam.sim.base import EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
 from vjepa_wam.sim.worker import WorkerDied, WorkerProcess
 
@@ -305,21 +306,14 @@ class _Evaluation:
 
     def save_video(self, episode_id: str, frames_THWC: np.ndarray) -> None:
         self.videos[episode_id] = frames_THWC
-        write_video(self.video_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", episode_id) + ".mp4"), frames_THWC, VIDEO_FPS)
+        write_rollout_video(self.video_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", episode_id) + ".mp4"), frames_THWC, VIDEO_FPS)
 
 
-def write_video(path: Path, frames_THWC: np.ndarray, fps: int) -> None:
-    """H.264 MP4 of uint8 RGB frames (PyAV); odd sizes are padded to even."""
-    import av
-
+def write_rollout_video(path: Path, frames_THWC: np.ndarray, fps: int) -> None:
+    """H.264 MP4 (yuv420p) of an episode's uint8 RGB frames; odd sizes are padded to even."""
     frames_THWC = np.pad(frames_THWC, ((0, 0), (0, frames_THWC.shape[1] % 2), (0, frames_THWC.shape[2] % 2), (0, 0)))
     path.parent.mkdir(parents=True, exist_ok=True)
-    with av.open(str(path), "w") as container:
-        stream = container.add_stream("h264", rate=fps)
-        stream.width, stream.height, stream.pix_fmt = frames_THWC.shape[2], frames_THWC.shape[1], "yuv420p"
-        for frame in frames_THWC:
-            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")))
-        container.mux(stream.encode())
+    write_video(path, frames_THWC, fps)
 
 
 def run_evaluation(

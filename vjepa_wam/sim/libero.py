@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from vjepa_wam.io import write_text_atomic
 from vjepa_wam.sim.base import (
     CameraGate,
     EnvSpec,
@@ -114,9 +115,7 @@ def ensure_libero_config() -> dict[str, str]:
     text = yaml.safe_dump(config, sort_keys=True)
     target = cache / "config.yaml"
     if not target.exists() or target.read_text() != text:
-        temp = target.with_suffix(f".tmp{os.getpid()}")
-        temp.write_text(text)
-        os.replace(temp, target)
+        write_text_atomic(target, text)
     os.environ[_CONFIG_ENV] = str(cache)
     return config
 

@@ -15,12 +15,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
 
 from vjepa_wam.encoders.checkpoints import atomic_save
+from vjepa_wam.io import write_text_atomic
 from vjepa_wam.text.base import FrozenTextEncoder
 
 DEFAULT_TEMPLATE = "{instruction}"
@@ -79,9 +79,7 @@ class PromptCache:
         if manifest.is_file():
             return
         manifest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = manifest.with_name(f".encoder.json.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(self._description(encoder), indent=2, sort_keys=True))
-        os.replace(tmp, manifest)
+        write_text_atomic(manifest, json.dumps(self._description(encoder), indent=2, sort_keys=True))
 
 
 def stack_prompts(items: list[tuple[torch.Tensor, torch.Tensor]]) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,0 +1,106 @@
+"""Writing files: atomically (a temporary file beside the target, then ``os.replace``) and MP4 videos (PyAV).
+
+Every file the project writes in place goes through :func:`atomic_path` (or the text / bytes / JSON shorthands),
+so a reader, a crash or a second process never sees a half-written file: the temporary file lives in the
+target's directory (the rename stays on one file system, hence atomic), carries the writer's pid (two processes
+writing the same file never share a temporary file), is flushed to disk before the rename and removed when the
+write fails.  :func:`write_video` is the one MP4 encoder (episode shards, rollout videos, synthetic LeRobot
+datasets).  This module imports nothing else of ``vjepa_wam``.
+
+Shape letters as in ``vjepa_wam/constants.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from fractions import Fraction
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """A temporary path to write instead of ``path``; on a clean exit it replaces ``path``, on an error it is removed.
+
+    The temporary name is ``<name>.<pid>.tmp`` in ``path``'s directory (which must exist); stale ``*.tmp`` files
+    of an interrupted process are the resumable writers' to clean up.
+    """
+    path = Path(path)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    try:
+        yield tmp
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+    return Path(path)
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def write_json_atomic(path: str | Path, obj: Any, indent: int = 1, sort_keys: bool = True) -> Path:
+    """JSON and a final newline (sorted keys by default: the same object always gives the same bytes)."""
+    return write_text_atomic(path, json.dumps(obj, sort_keys=sort_keys, indent=indent) + "\n")
+
+
+def write_video(
+    target: str | Path | BinaryIO,
+    frames_THWC: np.ndarray,
+    fps: float,
+    codec: str = "libx264",
+    pix_fmt: str = "yuv420p",
+    options: Mapping[str, str] | None = None,
+    threads: int | None = None,
+) -> None:
+    """Encode uint8 RGB frames (T, H, W, 3) into an MP4 with PyAV: one frame per 1/fps, then the encoder flushed.
+
+    Args:
+        target: a file path (written atomically) or a writable binary file object (e.g. ``io.BytesIO``).
+        frames_THWC: the frames; yuv420p needs even H and W.
+        fps: frame rate (the stream's time base is 1/fps).
+        codec: PyAV encoder name (``libx264``, ``libsvtav1``, ...).
+        pix_fmt: the stream's pixel format (``yuv420p``; ``yuv444p`` keeps full-resolution colour).
+        options: encoder options (``{"crf": "18"}``).
+        threads: encoder threads (1: the bitstream depends on the pixels only; None: the encoder's default).
+    """
+    if frames_THWC.ndim != 4 or frames_THWC.shape[-1] != 3 or frames_THWC.dtype != np.uint8:
+        raise ValueError(f"write_video expects uint8 frames (T, H, W, 3), got {frames_THWC.dtype} {frames_THWC.shape}")
+    if isinstance(target, (str, Path)):
+        with atomic_path(target) as tmp, open(tmp, "wb") as f:
+            _encode(f, frames_THWC, fps, codec, pix_fmt, options, threads)
+    else:
+        _encode(target, frames_THWC, fps, codec, pix_fmt, options, threads)
+
+
+def _encode(
+    f: BinaryIO, frames_THWC: np.ndarray, fps: float, codec: str, pix_fmt: str, options: Mapping[str, str] | None,
+    threads: int | None,
+) -> None:  # fmt: skip
+    import av
+
+    with av.open(f, mode="w", format="mp4") as container:
+        stream = container.add_stream(codec, rate=Fraction(fps).limit_denominator(1001))
+        stream.width, stream.height, stream.pix_fmt = frames_THWC.shape[2], frames_THWC.shape[1], pix_fmt
+        if options:
+            stream.options = dict(options)
+        if threads is not None:
+            stream.codec_context.thread_count = threads
+        for frame_HWC in frames_THWC:
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(np.ascontiguousarray(frame_HWC), format="rgb24")))
+        container.mux(stream.encode(None))
