@@ -1,13 +1,16 @@
 """A datamodule over a tiny synthetic LIBERO-layout dataset that writes itself on first use.
 
-``prepare_data`` runs the project's own pipeline (``data_prep.synthetic.prepare_tiny_libero``: original-layout
-LIBERO HDF5 -> shards -> stats -> text embeddings -> latent cache) when ``root`` holds no manifest, so the tiny
-configs (``configs/tiny/``) train from a fresh clone with nothing downloaded.  Everything after that is the real
-:class:`~vjepa_wam.data.datamodules.WAMDataModule`.
+``prepare_data`` runs the project's own pipeline when a piece is missing: original-layout LIBERO HDF5 -> shards
+-> stats (``data_prep.synthetic.prepare_tiny_libero``, when ``root`` holds no manifest), then the prompt embeddings of
+the configured text encoder and, in cached-latent mode, the latent cache of the configured encoder cut with this
+datamodule's own sample geometry (chunk, strides, views).  Each run thus builds what its own config reads, so the
+tiny configs (``configs/tiny/``) train from a fresh clone in any order with nothing downloaded.  Everything after
+that is the real :class:`~vjepa_wam.data.datamodules.WAMDataModule`.
 """
 
 from __future__ import annotations
 
+from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.datamodules import WAMDataModule
 
 
@@ -28,14 +31,23 @@ class TinySyntheticDataModule(WAMDataModule):
         super().__init__(**kwargs)
         if self.root.name != "root":
             raise ValueError(f"TinySyntheticDataModule root must end in '/root' (got {self.root})")
-        self.synthetic = dict(n_files=n_files, n_demos=n_demos, T=episode_length, image_size=source_image_size)
+        self.synthetic = {"n_files": n_files, "n_demos": n_demos, "T": episode_length, "image_size": source_image_size}
 
     def prepare_data(self) -> None:
-        if (self.root / "manifest.json").is_file():
-            return
-        from data_prep.synthetic import prepare_tiny_libero
+        if not (self.root / "manifest.json").is_file():
+            from data_prep.synthetic import prepare_tiny_libero
 
-        prepare_tiny_libero(
-            self.root.parent, encoder=self.encoder, text_encoder=self.text_encoder, chunk=self.spec.chunk or 8,
-            stride=self.spec.decision_stride, **self.synthetic,
-        )
+            prepare_tiny_libero(self.root.parent, encoder=None, text_encoder=self.text_encoder, **self.synthetic)
+        if not (lc.text_dir(self.root, self.text_encoder) / "index.json").is_file():
+            from data_prep.text import write_text_cache
+
+            write_text_cache(self.root, self.text_encoder, device="cpu")
+        if self.latents == "cached":
+            key = self.expected_encoder_identity()["key"]
+            if not (lc.latent_dir(self.root, self.encoder, key, self.precision) / "manifest.json").is_file():
+                from data_prep.latents import write_latents
+
+                write_latents(
+                    self.root, self.encoder, weights=self.encoder_weights, precision=self.precision, device="cpu",
+                    spec=self.spec, views=self.views, image_size=self.image_size,
+                )
