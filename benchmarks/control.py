@@ -9,8 +9,10 @@ noise seed) and action jerk, the mean |second difference| of the executed contin
 averaged over the episodes).  ``sync`` and ``sync_te`` make the world wait, so the delay does not enter their
 rollouts: they run at d = 0 and their rows at d > 0 are those rollouts (``rollouts_of``).
 
-Resumable: every cell appends its episodes to ``<out>/<mode>_d<delay>_s<seed>.jsonl`` and a rerun skips the
-finished ones; ``<out>/timing.json`` accumulates each cell's wall time.  Rewrites the table of docs/control.md.
+All cells run as one evaluation (the simulator workers are built once), each episode under the id
+``<mode>_d<delay>_s<seed>/<episode id>`` with its cell's execution mode and the per-episode flow noise of its
+seed (the same noise in every cell).  Resumable: episodes are appended to ``<out>/episodes.jsonl`` and a rerun
+skips the finished ones; ``<out>/timing.json`` accumulates the wall time.  Rewrites the table of docs/control.md.
 
     python -m benchmarks.control [--ckpt results/demo/runs/demo/version_0/checkpoints/last.ckpt] [--seeds 0 1 2]
         [--modes sync async async_te rtc sync_te] [--delays 0 2 4 8] [--out results/control_sweep]
@@ -19,6 +21,7 @@ finished ones; ``<out>/timing.json`` accumulates each cell's wall time.  Rewrite
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import statistics
@@ -56,50 +59,86 @@ def default_checkpoint() -> Path:
     return found[-1]
 
 
+def cell_name(mode: str, delay: int, seed: int) -> str:
+    return f"{mode}_d{delay}_s{seed}"
+
+
 def cells(modes: Sequence[str], delays: Sequence[int], seeds: Sequence[int]) -> list[tuple[int, str, int]]:
     """(seed, mode, delay) of every rollout set to run, seed-major (a partial sweep covers every cell)."""
     return [(seed, mode, delay) for seed in seeds for delay in delays for mode in modes
             if not (mode in WAITING_MODES and delay != delays[0])]
 
 
-def run_cell(module, protocol: dict, seed: int, mode: str, delay: int, out: Path, timing: dict) -> None:
+class CellPolicy:
+    """One policy for every cell of the sweep: a request of episode ``<cell>/<episode id>`` is answered under the
+    plain episode id with that cell's own per-episode noise (``EpisodeNoise`` of the cell's seed), so every cell
+    draws the same noise for an episode as a single evaluation with that seed would, whatever else runs beside it.
+    """
+
+    def __init__(self, policy, seeds: dict[str, int]) -> None:
+        from vjepa_wam.policy import EpisodeNoise
+
+        if not isinstance(getattr(policy, "noise", None), EpisodeNoise):
+            raise TypeError("CellPolicy needs a WAMPolicy with seeded EpisodeNoise (noise_seed not None)")
+        self.policy, shape = policy, policy.noise.shape
+        self.noise = {cell: EpisodeNoise(seed, shape) for cell, seed in seeds.items()}
+
+    def act(self, requests: list) -> list[np.ndarray]:
+        chunks: list[np.ndarray | None] = [None] * len(requests)
+        groups: dict[str, list[int]] = {}
+        for i, request in enumerate(requests):
+            groups.setdefault(request.episode_id.partition("/")[0], []).append(i)
+        for cell, indices in groups.items():
+            self.policy.noise = self.noise[cell]
+            own = [dataclasses.replace(requests[i], episode_id=requests[i].episode_id.partition("/")[2])
+                   for i in indices]
+            for i, chunk in zip(indices, self.policy.act(own), strict=True):
+                chunks[i] = chunk
+        return chunks
+
+
+def run_sweep(module, protocol: dict, todo: Sequence[tuple[int, str, int]], out: Path) -> float:
+    """Every cell's episodes in one evaluation (the simulator workers are built once); returns its wall time."""
     from vjepa_wam.policy import WAMPolicy
     from vjepa_wam.sim import list_episodes, run_evaluation
 
-    name = f"{mode}_d{delay}_s{seed}"
-    control = ControlConfig(**{**protocol.get("control", {}), "mode": mode, "delay_steps": delay})
-    episodes = list_episodes(protocol["suite"], protocol.get("tasks"), protocol["episodes_per_task"],
-                             **(protocol.get("suite_kwargs") or {}))
+    base = list_episodes(protocol["suite"], protocol.get("tasks"), protocol["episodes_per_task"],
+                         **(protocol.get("suite_kwargs") or {}))
+    controls = {cell_name(m, d, s): ControlConfig(**{**protocol.get("control", {}), "mode": m, "delay_steps": d})
+                for s, m, d in todo}
+    episodes = [dataclasses.replace(e, episode_id=f"{cell_name(m, d, s)}/{e.episode_id}")
+                for s, m, d in todo for e in base]
+    policy = CellPolicy(WAMPolicy(module, "cpu", noise_seed=0), {cell_name(m, d, s): s for s, m, d in todo})
     start = time.monotonic()
-    summary = run_evaluation(protocol["suite"], protocol.get("env_kwargs"), episodes,
-                             WAMPolicy(module, "cpu", noise_seed=seed), num_workers=protocol.get("num_workers", 2),
-                             out_jsonl=out / f"{name}.jsonl", timeout_s=600, control=control)
-    timing[name] = round(timing.get(name, 0.0) + time.monotonic() - start, 1)
-    write_json("timing.json", timing, out)
-    print(f"{name}: success {summary.success_rate:.3f} jerk {summary.tables['pooled']['jerk']:.4f} "
-          f"({time.monotonic() - start:.0f} s)", flush=True)
+    run_evaluation(protocol["suite"], protocol.get("env_kwargs"), episodes, policy,
+                   num_workers=protocol.get("num_workers", 2), out_jsonl=out / "episodes.jsonl", timeout_s=600,
+                   control=lambda episode: controls[episode.episode_id.partition("/")[0]])
+    return time.monotonic() - start
 
 
-def row(out: Path, mode: str, delay: int, seeds: Sequence[int], exec_steps: int, fps: int, timing: dict,
+def row(records: Sequence[dict], mode: str, delay: int, seeds: Sequence[int], exec_steps: int, fps: int,
         measured_delay: int) -> dict:
-    from vjepa_wam.sim.evaluate import read_results
-
-    names = [f"{mode}_d{measured_delay}_s{seed}" for seed in seeds]
-    per_seed = [read_results(out / f"{name}.jsonl") for name in names]
-    records = [r for rs in per_seed for r in rs]
-    jerks = [r["jerk"] for r in records if r["jerk"] is not None]
+    """One table row from the sweep's records (those of ``mode`` at ``measured_delay``, per seed)."""
+    per_seed = [[r for r in records if r["episode_id"].partition("/")[0] == cell_name(mode, measured_delay, seed)]
+                for seed in seeds]
+    if not all(per_seed):
+        raise ValueError(f"no finished episodes of {mode} at d = {measured_delay} for some of the seeds {seeds}")
+    pooled = [r for rs in per_seed for r in rs]
     rates = [float(np.mean([r["success"] for r in rs])) for rs in per_seed]
+
+    def jerk(rs):
+        return float(np.mean([r["jerk"] for r in rs if r["jerk"] is not None]))
+
     entry = {
         "mode": mode, "delay": delay, "latency_ms": round(1000 * delay / fps),
         "horizon": max(exec_steps, delay) if mode not in WAITING_MODES else exec_steps,
-        "episodes": len(records), "successes": int(sum(r["success"] for r in records)),
-        "success_rate": float(np.mean([r["success"] for r in records])),
+        "episodes": len(pooled), "successes": int(sum(r["success"] for r in pooled)),
+        "success_rate": float(np.mean([r["success"] for r in pooled])),
         "success_rate_per_seed": dict(zip(map(str, seeds), rates)),
         "success_rate_seed_std": statistics.stdev(rates) if len(rates) > 1 else 0.0,
-        "jerk": float(np.mean(jerks)), "jerk_per_seed": {
-            str(s): float(np.mean([r["jerk"] for r in rs if r["jerk"] is not None])) for s, rs in zip(seeds, per_seed)},
-        "mean_steps": float(np.mean([r["steps"] for r in records])),
-        "seconds": round(sum(timing.get(n, 0.0) for n in names), 1),
+        "jerk": jerk(pooled), "jerk_per_seed": {str(s): jerk(rs) for s, rs in zip(seeds, per_seed)},
+        "mean_steps": float(np.mean([r["steps"] for r in pooled])),
+        "episode_seconds": float(np.mean([r["seconds"] for r in pooled])),
     }
     if measured_delay != delay:
         entry["rollouts_of"] = {"mode": mode, "delay": measured_delay}  # the world waits: the same rollouts
@@ -138,12 +177,16 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--delays", nargs="+", type=int, default=[0, 2, 4, 8])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="policy noise seeds")
     ap.add_argument("--out", type=Path, default=REPO / "results" / "control_sweep", help="per-cell JSONL")
+    ap.add_argument("--episodes-per-task", type=int, default=None, help="default: the config's (a smaller smoke run)")
     ap.add_argument("--no-docs", action="store_true", help="do not rewrite the table of docs/control.md")
     args = ap.parse_args(argv)
     ckpt = (args.ckpt or default_checkpoint()).resolve()
     if not ckpt.is_file():
         raise FileNotFoundError(f"checkpoint {ckpt} does not exist")
     protocol = rollout_protocol(args.config)
+    todo = cells(args.modes, args.delays, args.seeds)
+    if args.episodes_per_task is not None:
+        protocol["episodes_per_task"] = args.episodes_per_task
     args.out.mkdir(parents=True, exist_ok=True)
     timing_path = args.out / "timing.json"
     timing = json.loads(timing_path.read_text()) if timing_path.is_file() else {}
@@ -154,19 +197,21 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     torch.set_num_threads(1)  # the simulator workers use the other core
     module = WorldActionTraining.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    for seed, mode, delay in cells(args.modes, args.delays, args.seeds):
-        run_cell(module, protocol, seed, mode, delay, args.out, timing)
-    return report(args, ckpt, protocol, timing)
+    timing["wall_s"] = round(timing.get("wall_s", 0.0) + run_sweep(module, protocol, todo, args.out), 1)
+    write_json("timing.json", timing, args.out)
+    return report(args, ckpt, protocol, timing["wall_s"])
 
 
-def report(args: argparse.Namespace, ckpt: Path, protocol: dict, timing: dict) -> dict:
+def report(args: argparse.Namespace, ckpt: Path, protocol: dict, wall_s: float) -> dict:
     from vjepa_wam.sim import make_env
+    from vjepa_wam.sim.evaluate import read_results
 
     env = make_env(protocol["suite"], **(protocol.get("env_kwargs") or {}))
     exec_steps, fps = env.spec.exec_steps, env.spec.fps
     env.close()
-    rows = [row(args.out, mode, delay, args.seeds, exec_steps, fps, timing,
-                args.delays[0] if mode in WAITING_MODES else delay) for mode in args.modes for delay in args.delays]
+    records = read_results(args.out / "episodes.jsonl")
+    rows = [row(records, mode, delay, args.seeds, exec_steps, fps, args.delays[0] if mode in WAITING_MODES else delay)
+            for mode in args.modes for delay in args.delays]
     defaults = ControlConfig(**protocol.get("control", {}))
     payload = {
         "rows": rows, "machine": {**machine(), "cpu": "2-core CPU, shared with other jobs"},
@@ -177,7 +222,7 @@ def report(args: argparse.Namespace, ckpt: Path, protocol: dict, timing: dict) -
                      "env_kwargs": protocol.get("env_kwargs"), "exec_steps": exec_steps, "control_hz": fps,
                      "noise_seeds": list(args.seeds), "ensemble_decay": defaults.ensemble_decay,
                      "max_guidance": defaults.max_guidance},
-        "wall_s": round(sum(timing.values()), 1),
+        "wall_s": wall_s,
         "notes": "success_rate pools the seeds' episodes; jerk = mean |second difference| of the executed "
                  "continuous action dims, per episode, averaged; sync and sync_te rows at d > 0 are their d = 0 "
                  "rollouts (the world waits)",

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from benchmarks import control as sweep
-from vjepa_wam.sim.evaluate import append_result
 
 
 def test_control_sweep_reads_the_demo_recipes_rollout_protocol():
@@ -22,29 +22,63 @@ def test_control_sweep_runs_waiting_modes_once_and_everything_else_per_delay():
                    (1, "sync", 0), (1, "rtc", 0), (1, "rtc", 2), (1, "rtc", 4)]
 
 
-def write_cell(out, name: str, outcomes: list[tuple[bool, float]]) -> None:
-    for i, (success, jerk) in enumerate(outcomes):
-        append_result(out / f"{name}.jsonl", {"episode_id": f"demo/red/{i}", "success": success, "steps": 10 + i,
-                                              "jerk": jerk})
+def records(cell: str, outcomes: list[tuple[bool, float]]) -> list[dict]:
+    return [{"episode_id": f"{cell}/demo/red/{i}", "success": success, "steps": 10 + i, "jerk": jerk, "seconds": 2.0}
+            for i, (success, jerk) in enumerate(outcomes)]
 
 
-def test_control_sweep_rows_pool_seeds_and_mark_reused_rollouts(tmp_path):
-    write_cell(tmp_path, "rtc_d4_s0", [(True, 0.1), (False, 0.3)])
-    write_cell(tmp_path, "rtc_d4_s1", [(True, 0.2), (True, 0.2)])
-    write_cell(tmp_path, "sync_d0_s0", [(True, 0.0), (True, 0.0)])
-    write_cell(tmp_path, "sync_d0_s1", [(False, 0.0), (True, 0.0)])
-    timing = {"rtc_d4_s0": 10.0, "rtc_d4_s1": 12.5, "sync_d0_s0": 3.0, "sync_d0_s1": 4.0}
-    rtc = sweep.row(tmp_path, "rtc", 4, [0, 1], exec_steps=4, fps=20, timing=timing, measured_delay=4)
+def test_control_sweep_rows_pool_seeds_and_mark_reused_rollouts():
+    done = (records("rtc_d4_s0", [(True, 0.1), (False, 0.3)]) + records("rtc_d4_s1", [(True, 0.2), (True, 0.2)])
+            + records("sync_d0_s0", [(True, 0.0), (True, 0.0)]) + records("sync_d0_s1", [(False, 0.0), (True, 0.0)])
+            + records("rtc_d2_s0", [(False, 9.0)]))
+    rtc = sweep.row(done, "rtc", 4, [0, 1], exec_steps=4, fps=20, measured_delay=4)
     assert rtc["episodes"] == 4 and rtc["success_rate"] == 0.75
     assert rtc["success_rate_per_seed"] == {"0": 0.5, "1": 1.0} and rtc["jerk"] == pytest.approx(0.2)
-    assert rtc["latency_ms"] == 200 and rtc["horizon"] == 4 and rtc["seconds"] == 22.5 and "rollouts_of" not in rtc
-    sync8 = sweep.row(tmp_path, "sync", 8, [0, 1], exec_steps=4, fps=20, timing=timing, measured_delay=0)
+    assert rtc["latency_ms"] == 200 and rtc["horizon"] == 4 and rtc["mean_steps"] == 10.5 and "rollouts_of" not in rtc
+    sync8 = sweep.row(done, "sync", 8, [0, 1], exec_steps=4, fps=20, measured_delay=0)
     assert sync8["rollouts_of"] == {"mode": "sync", "delay": 0} and sync8["success_rate"] == 0.75
     assert sync8["horizon"] == 4 and sync8["latency_ms"] == 400
+    with pytest.raises(ValueError, match="no finished episodes of rtc at d = 2"):
+        sweep.row(done, "rtc", 2, [0, 1], exec_steps=4, fps=20, measured_delay=2)
     text = sweep.table([rtc, {**sync8, "mode": "rtc", "delay": 8}], ["rtc"], [4, 8])
     assert text.splitlines()[0] == "| mode | d = 4 (200 ms) | d = 8 (400 ms) |"
     assert text.splitlines()[2] == "| `rtc` | 0.75 ± 0.35 (0.200) | 0.75 ± 0.35 (0.000) |"
     json.dumps([rtc, sync8])  # the rows are JSON
+
+
+class NoisePolicy:
+    """A WAMPolicy stand-in: answers each request with its episode's next noise draw."""
+
+    def __init__(self) -> None:
+        from vjepa_wam.policy import EpisodeNoise
+
+        self.noise = EpisodeNoise(0, (4, 2))
+        self.seen: list[str] = []
+
+    def act(self, requests):
+        self.seen += [r.episode_id for r in requests]
+        return list(self.noise.draw([r.episode_id for r in requests]).numpy())
+
+
+def test_control_sweep_cells_draw_their_own_seeds_noise_under_the_plain_episode_id():
+    from vjepa_wam.policy import EpisodeNoise
+    from vjepa_wam.sim.base import PolicyRequest
+
+    def request(episode_id):
+        return PolicyRequest({"agentview": np.zeros((2, 4, 4, 3), np.uint8)}, np.zeros(8, np.float32), "x", episode_id)
+
+    inner = NoisePolicy()
+    policy = sweep.CellPolicy(inner, {"rtc_d4_s1": 1, "sync_d0_s1": 1, "sync_d0_s0": 0})
+    a, b, c = policy.act([request("rtc_d4_s1/demo/red/7"), request("sync_d0_s1/demo/red/7"),
+                          request("sync_d0_s0/demo/red/7")])
+    (a2,) = policy.act([request("rtc_d4_s1/demo/red/7")])
+    alone = EpisodeNoise(1, (4, 2))
+    np.testing.assert_array_equal(a, alone.draw(["demo/red/7"])[0].numpy())  # as an evaluation with seed 1 alone
+    np.testing.assert_array_equal(a2, alone.draw(["demo/red/7"])[0].numpy())  # its second chunk: not b's draw
+    np.testing.assert_array_equal(a, b)  # the same noise in every cell of a seed
+    assert not np.array_equal(a, c) and set(inner.seen) == {"demo/red/7"}
+    with pytest.raises(TypeError, match="seeded EpisodeNoise"):
+        sweep.CellPolicy(object(), {})
 
 
 def test_control_sweep_rewrites_only_the_docs_table(tmp_path, monkeypatch):

@@ -29,7 +29,7 @@ import selectors
 import sys
 import time
 from collections import defaultdict, deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +44,7 @@ from vjepa_wam.sim.worker import WorkerDied, WorkerProcess
 RESULT_KEYS = ("episode_id", "suite", "task", "category", "seed", "init_state", "instruction", "success", "steps",
                "seconds", "failure_reason", "jerk")
 VIDEO_FPS = 10
+ControlOf = Callable[[EpisodeSpec], ControlConfig]  # per-episode execution modes (one evaluation, many settings)
 
 
 # -- JSONL results ------------------------------------------------------------------------------------
@@ -239,7 +240,7 @@ class _Evaluation:
     """State of one :func:`run_evaluation` call (kept small so each step is a short method)."""
 
     def __init__(self, target: str, env_kwargs: Mapping[str, Any], out: Path, timeout_s: float,
-                 video_ids: set[str], video_dir: Path, control: ControlConfig) -> None:
+                 video_ids: set[str], video_dir: Path, control: ControlConfig | ControlOf) -> None:
         self.target, self.env_kwargs, self.out, self.timeout_s = target, dict(env_kwargs), out, timeout_s
         self.control = control
         self.video_ids, self.video_dir = video_ids, video_dir
@@ -252,7 +253,10 @@ class _Evaluation:
             slot.worker.start()  # first episode, or a replacement after a crash or timeout
         self.send(slot, {"cmd": "episode", "target": self.target, "env_kwargs": self.env_kwargs,
                          "episode": episode.to_dict(), "record_video": episode.episode_id in self.video_ids,
-                         "video_fps": VIDEO_FPS, "control": self.control.to_dict()})
+                         "video_fps": VIDEO_FPS, "control": self.control_of(episode).to_dict()})
+
+    def control_of(self, episode: EpisodeSpec) -> ControlConfig:
+        return self.control if isinstance(self.control, ControlConfig) else self.control(episode)
 
     def send(self, slot: _Slot, message: Mapping[str, Any]) -> None:
         try:
@@ -336,7 +340,7 @@ def run_evaluation(
     python: str | None = None,
     video_episodes: int = 0,
     batch_window_s: float = 1.0,
-    control: ControlConfig | None = None,
+    control: ControlConfig | ControlOf | None = None,
 ) -> EvalSummary:
     """Evaluates ``policy`` on ``episodes`` of suite ``env_name`` with ``num_workers`` simulator processes.
 
@@ -351,7 +355,8 @@ def run_evaluation(
         python: interpreter for the workers (None: this one).
         video_episodes: record videos of the first this many requested episodes.
         batch_window_s: how long a round waits for slower workers once one has answered.
-        control: how the workers execute the chunks (``vjepa_wam.control.ControlConfig``; None: ``sync``).
+        control: how the workers execute the chunks (``vjepa_wam.control.ControlConfig``, or a function of the
+            episode giving one; None: ``sync``).
     """
     start = time.monotonic()
     ids = [e.episode_id for e in episodes]
