@@ -63,3 +63,14 @@ def test_control_callback_takes_a_control_config(tmp_path):
     assert callback.control.ensembled and callback.control.delay(20) == 4
     assert RolloutEvaluation(suite="demo").control == ControlConfig()  # sync by default
     assert json.dumps(callback.control.to_dict())  # what results.json records
+
+
+def test_control_can_differ_per_episode_in_one_evaluation(tmp_path):
+    episodes = [e for e in CountingEnv.episodes(tasks=["b"], episodes_per_task=4) if e.seed % 2]  # seeds 1, 3
+    policy = StepPolicy()
+    controls = {1: ControlConfig(mode="sync"), 3: ControlConfig(mode="async", delay_steps=6)}
+    run_evaluation(TARGET, {}, episodes, policy, num_workers=1, out_jsonl=tmp_path / "r.jsonl", timeout_s=60,
+                   control=lambda episode: controls[episode.seed])
+    steps = {e.episode_id: [int(r.state[0]) for r in policy.requests if r.episode_id == e.episode_id]
+             for e in episodes}
+    assert list(steps.values()) == [[0, 4, 8], [0, 6]]  # a delay above exec_steps: one request every 6 steps
