@@ -82,6 +82,7 @@ class CellPolicy:
             raise TypeError("CellPolicy needs a WAMPolicy with seeded EpisodeNoise (noise_seed not None)")
         self.policy, shape = policy, policy.noise.shape
         self.noise = {cell: EpisodeNoise(seed, shape) for cell, seed in seeds.items()}
+        self.calls: dict[str, list[float]] = {}  # cell -> [policy calls, their seconds]
 
     def act(self, requests: list) -> list[np.ndarray]:
         chunks: list[np.ndarray | None] = [None] * len(requests)
@@ -92,13 +93,17 @@ class CellPolicy:
             self.policy.noise = self.noise[cell]
             own = [dataclasses.replace(requests[i], episode_id=requests[i].episode_id.partition("/")[2])
                    for i in indices]
+            start = time.perf_counter()
             for i, chunk in zip(indices, self.policy.act(own), strict=True):
                 chunks[i] = chunk
+            spent = self.calls.setdefault(cell, [0, 0.0])
+            spent[0], spent[1] = spent[0] + 1, spent[1] + time.perf_counter() - start
         return chunks
 
 
-def run_sweep(module, protocol: dict, todo: Sequence[tuple[int, str, int]], out: Path) -> float:
-    """Every cell's episodes in one evaluation (the simulator workers are built once); returns its wall time."""
+def run_sweep(module, protocol: dict, todo: Sequence[tuple[int, str, int]], out: Path, timing: dict) -> None:
+    """Every cell's episodes in one evaluation (the simulator workers are built once); adds its wall time and
+    each cell's policy calls and their seconds to ``timing``."""
     from vjepa_wam.policy import WAMPolicy
     from vjepa_wam.sim import list_episodes, run_evaluation
 
@@ -110,15 +115,22 @@ def run_sweep(module, protocol: dict, todo: Sequence[tuple[int, str, int]], out:
                 for s, m, d in todo for e in base]
     policy = CellPolicy(WAMPolicy(module, "cpu", noise_seed=0), {cell_name(m, d, s): s for s, m, d in todo})
     start = time.monotonic()
-    run_evaluation(protocol["suite"], protocol.get("env_kwargs"), episodes, policy,
-                   num_workers=protocol.get("num_workers", 2), out_jsonl=out / "episodes.jsonl", timeout_s=600,
-                   control=lambda episode: controls[episode.episode_id.partition("/")[0]])
-    return time.monotonic() - start
+    try:
+        run_evaluation(protocol["suite"], protocol.get("env_kwargs"), episodes, policy,
+                       num_workers=protocol.get("num_workers", 2), out_jsonl=out / "episodes.jsonl", timeout_s=600,
+                       control=lambda episode: controls[episode.episode_id.partition("/")[0]])
+    finally:  # an interrupted sweep keeps what it measured
+        timing["wall_s"] = round(timing.get("wall_s", 0.0) + time.monotonic() - start, 1)
+        for cell, (calls, seconds) in policy.calls.items():
+            before = timing.setdefault("policy", {}).get(cell, [0, 0.0])
+            timing["policy"][cell] = [before[0] + calls, round(before[1] + seconds, 3)]
+        write_json("timing.json", timing, out)
 
 
 def row(records: Sequence[dict], mode: str, delay: int, seeds: Sequence[int], exec_steps: int, fps: int,
-        measured_delay: int) -> dict:
-    """One table row from the sweep's records (those of ``mode`` at ``measured_delay``, per seed)."""
+        measured_delay: int, policy_calls: dict | None = None) -> dict:
+    """One table row from the sweep's records (those of ``mode`` at ``measured_delay``, per seed) and the policy
+    calls of its cells (``cell -> [calls, seconds]``)."""
     per_seed = [[r for r in records if r["episode_id"].partition("/")[0] == cell_name(mode, measured_delay, seed)]
                 for seed in seeds]
     if not all(per_seed):
@@ -140,6 +152,9 @@ def row(records: Sequence[dict], mode: str, delay: int, seeds: Sequence[int], ex
         "mean_steps": float(np.mean([r["steps"] for r in pooled])),
         "episode_seconds": float(np.mean([r["seconds"] for r in pooled])),
     }
+    calls = [(policy_calls or {}).get(cell_name(mode, measured_delay, s)) for s in seeds]
+    if all(calls):
+        entry["policy_ms_per_call"] = round(1000 * sum(c[1] for c in calls) / sum(c[0] for c in calls), 1)
     if measured_delay != delay:
         entry["rollouts_of"] = {"mode": mode, "delay": measured_delay}  # the world waits: the same rollouts
     return entry
@@ -197,12 +212,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     torch.set_num_threads(1)  # the simulator workers use the other core
     module = WorldActionTraining.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    timing["wall_s"] = round(timing.get("wall_s", 0.0) + run_sweep(module, protocol, todo, args.out), 1)
-    write_json("timing.json", timing, args.out)
-    return report(args, ckpt, protocol, timing["wall_s"])
+    run_sweep(module, protocol, todo, args.out, timing)
+    return report(args, ckpt, protocol, timing)
 
 
-def report(args: argparse.Namespace, ckpt: Path, protocol: dict, wall_s: float) -> dict:
+def report(args: argparse.Namespace, ckpt: Path, protocol: dict, timing: dict) -> dict:
     from vjepa_wam.sim import make_env
     from vjepa_wam.sim.evaluate import read_results
 
@@ -210,8 +224,8 @@ def report(args: argparse.Namespace, ckpt: Path, protocol: dict, wall_s: float) 
     exec_steps, fps = env.spec.exec_steps, env.spec.fps
     env.close()
     records = read_results(args.out / "episodes.jsonl")
-    rows = [row(records, mode, delay, args.seeds, exec_steps, fps, args.delays[0] if mode in WAITING_MODES else delay)
-            for mode in args.modes for delay in args.delays]
+    rows = [row(records, mode, delay, args.seeds, exec_steps, fps, args.delays[0] if mode in WAITING_MODES else delay,
+                timing.get("policy", {})) for mode in args.modes for delay in args.delays]
     defaults = ControlConfig(**protocol.get("control", {}))
     payload = {
         "rows": rows, "machine": {**machine(), "cpu": "2-core CPU, shared with other jobs"},
@@ -222,7 +236,7 @@ def report(args: argparse.Namespace, ckpt: Path, protocol: dict, wall_s: float) 
                      "env_kwargs": protocol.get("env_kwargs"), "exec_steps": exec_steps, "control_hz": fps,
                      "noise_seeds": list(args.seeds), "ensemble_decay": defaults.ensemble_decay,
                      "max_guidance": defaults.max_guidance},
-        "wall_s": wall_s,
+        "wall_s": timing["wall_s"],
         "notes": "success_rate pools the seeds' episodes; jerk = mean |second difference| of the executed "
                  "continuous action dims, per episode, averaged; sync and sync_te rows at d > 0 are their d = 0 "
                  "rollouts (the world waits)",

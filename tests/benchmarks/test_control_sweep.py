@@ -31,10 +31,12 @@ def test_control_sweep_rows_pool_seeds_and_mark_reused_rollouts():
     done = (records("rtc_d4_s0", [(True, 0.1), (False, 0.3)]) + records("rtc_d4_s1", [(True, 0.2), (True, 0.2)])
             + records("sync_d0_s0", [(True, 0.0), (True, 0.0)]) + records("sync_d0_s1", [(False, 0.0), (True, 0.0)])
             + records("rtc_d2_s0", [(False, 9.0)]))
-    rtc = sweep.row(done, "rtc", 4, [0, 1], exec_steps=4, fps=20, measured_delay=4)
+    calls = {"rtc_d4_s0": [10, 1.0], "rtc_d4_s1": [30, 2.0]}
+    rtc = sweep.row(done, "rtc", 4, [0, 1], exec_steps=4, fps=20, measured_delay=4, policy_calls=calls)
     assert rtc["episodes"] == 4 and rtc["success_rate"] == 0.75
     assert rtc["success_rate_per_seed"] == {"0": 0.5, "1": 1.0} and rtc["jerk"] == pytest.approx(0.2)
     assert rtc["latency_ms"] == 200 and rtc["horizon"] == 4 and rtc["mean_steps"] == 10.5 and "rollouts_of" not in rtc
+    assert rtc["policy_ms_per_call"] == 75.0  # 3 s over 40 calls
     sync8 = sweep.row(done, "sync", 8, [0, 1], exec_steps=4, fps=20, measured_delay=0)
     assert sync8["rollouts_of"] == {"mode": "sync", "delay": 0} and sync8["success_rate"] == 0.75
     assert sync8["horizon"] == 4 and sync8["latency_ms"] == 400
