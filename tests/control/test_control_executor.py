@@ -162,3 +162,11 @@ def test_control_robot_loop_with_a_slow_policy_never_runs_a_stale_or_future_acti
     for t, prefix in policy.prefixes:  # rtc: the running plan from the request's step on, its delay frozen
         rows = prefix["actions"][:, 0].tolist()
         assert prefix["frozen_steps"] == 3 and len(rows) >= 3 and rows == list(range(t, t + len(rows)))
+
+
+def test_control_layer_imports_no_torch_for_simulator_workers():
+    import subprocess
+    import sys
+
+    code = "import sys, vjepa_wam.control, vjepa_wam.control.robot, vjepa_wam.sim.worker; print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"
