@@ -229,7 +229,7 @@ def report(args: argparse.Namespace, ckpt: Path, protocol: dict, timing: dict) -
     defaults = ControlConfig(**protocol.get("control", {}))
     payload = {
         "rows": rows, "machine": {**machine(), "cpu": "2-core CPU, shared with other jobs"},
-        "date": time.strftime("%Y-%m-%d"), "checkpoint": str(ckpt),
+        "date": time.strftime("%Y-%m-%d"), "checkpoint": shown(ckpt),
         "command": "make control-sweep (python -m benchmarks.control)",
         "demo_eval": demo_eval(ckpt),
         "protocol": {"suite": protocol["suite"], "episodes_per_seed": rows[0]["episodes"] // len(args.seeds),
@@ -250,13 +250,19 @@ def report(args: argparse.Namespace, ckpt: Path, protocol: dict, timing: dict) -
     return payload
 
 
+def shown(path: Path) -> str:
+    """A path as the JSON records it: from the repository's ``results/`` on (another checkout's included)."""
+    parts = path.parts
+    return str(Path(*parts[len(parts) - parts[::-1].index("results") - 1:])) if "results" in parts else str(path)
+
+
 def demo_eval(ckpt: Path) -> dict | None:
     """``make demo``'s own validation of the checkpoint (its eval.json), when the checkpoint is in a demo output."""
     path = ckpt.parents[4] / "eval.json" if len(ckpt.parents) > 4 else None
     if path is None or not path.is_file():
         return None
     summary = json.loads(path.read_text())
-    return {"path": str(path), "success_rate": summary["success_rate"], "episodes": summary["episodes"],
+    return {"path": shown(path), "success_rate": summary["success_rate"], "episodes": summary["episodes"],
             "date": summary.get("date")}
 
 

@@ -92,3 +92,11 @@ def test_control_sweep_rewrites_only_the_docs_table(tmp_path, monkeypatch):
     page.write_text("no markers")
     with pytest.raises(ValueError, match="no <!-- control-sweep table: begin -->"):
         sweep.write_docs_table("| new |", "header")
+
+
+def test_control_sweep_records_paths_from_results_on():
+    from pathlib import Path
+
+    ckpt = Path("/work/main/results/demo/runs/demo/version_0/checkpoints/last.ckpt")
+    assert sweep.shown(ckpt) == "results/demo/runs/demo/version_0/checkpoints/last.ckpt"
+    assert sweep.shown(Path("/elsewhere/model.ckpt")) == "/elsewhere/model.ckpt"
