@@ -147,12 +147,20 @@ def predictor_flops(model, text_tokens: int, future_head: bool = True) -> int:
     return total
 
 
+def expert_condition_kv_flops(model, text_tokens: int) -> int:
+    """The expert's condition K/V of every layer, once per decision (batch 1)."""
+    e = model.expert.cfg
+    return e.depth * 2 * (text_tokens + 1) * e.dim * 2 * e.cond_heads * e.head_dim
+
+
 def expert_step_flops(model, text_tokens: int) -> int:
-    """One velocity evaluation of the expert (batch 1), condition K/V recomputed as in the reference."""
+    """One velocity evaluation of the expert (batch 1) over the decision's cached condition K/V; the time MLP and
+    the modulations of its flow time included (the reference computes them once per decision for all steps)."""
     e, g, k = model.expert.cfg, model.geometry, model.expert.chunk
     inner, a = e.heads * e.head_dim, model.expert.action_dim
     per_layer = 2 * e.dim * 6 * e.dim + _attention_block(k, g.context_tokens + k, e.dim, inner)
     per_layer += _cross(k, text_tokens + 1, e.dim, e.cond_heads * e.head_dim) + 6 * k * e.dim * e.mlp_hidden
+    per_layer -= 2 * (text_tokens + 1) * e.dim * 2 * e.cond_heads * e.head_dim  # condition K/V: once per decision
     io = 2 * k * 2 * a * e.dim + 2 * (e.time_embed_dim * e.dim + e.dim * e.dim) + 4 * e.dim * e.dim + 2 * k * e.dim * a
     return e.depth * per_layer + io
 
@@ -168,7 +176,7 @@ def decision_flops(model, text_tokens: int, steps: int = 10, vit: ViTShape | Non
         else encoder_context_flops(vit, g.grid[0] * g.grid[1] * g.context_tubelets, g.views),
         "predictor": predictor_flops(model, text_tokens),
         "expert": 2 * (text_tokens * text_dim + state_dim) * model.expert.cfg.dim
-        + steps * expert_step_flops(model, text_tokens),
+        + expert_condition_kv_flops(model, text_tokens) + steps * expert_step_flops(model, text_tokens),
     }
     parts["total"] = sum(parts.values())
     return parts

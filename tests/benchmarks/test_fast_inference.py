@@ -8,15 +8,16 @@ import pytest
 import torch
 
 from vjepa_wam.encoders import build_encoder
+from vjepa_wam.models.flow import euler_sample
 from vjepa_wam.models.inference import (
     FastPolicyCore,
     HostToDeviceProbe,
     InferenceOptions,
-    _token_coords,
+    Prompt,
     encode_context_pixels,
     reference_decision,
-    head_rope_tables,
 )
+from vjepa_wam.models.rope import grid_coords
 
 SWITCHES = ("cached_interface", "cache_prompt", "precompute_time", "skip_future_head")
 
@@ -59,15 +60,49 @@ def test_interface_and_future_head(wam, inputs, skip):
     core = FastPolicyCore(wam, None, InferenceOptions(skip_future_head=skip))
     core.set_prompt(inputs["text"], inputs["mask"])
     ref = wam.predictor(inputs["context"], inputs["text"], inputs["mask"], inputs["state"])
-    got = core._interface(inputs["context"], inputs["state"])
-    assert len(got) == len(ref.interface)
-    for (k, v), (rk, rv) in zip(got, ref.interface):  # fast layout (B, N, h, d), reference (B, h, N, d)
-        torch.testing.assert_close(k.transpose(1, 2), rk, atol=1e-6, rtol=1e-5)
-        torch.testing.assert_close(v.transpose(1, 2), rv, atol=1e-6, rtol=1e-5)
+    ctx = core.context(inputs["context"], inputs["state"])
+    assert len(ctx.joint) == len(ref.interface)
+    for joint, (rk, rv) in zip(ctx.joint, ref.interface):
+        torch.testing.assert_close(joint.k_ctx, rk, atol=1e-6, rtol=1e-5)
+        torch.testing.assert_close(joint.v_ctx, rv, atol=1e-6, rtol=1e-5)
     if skip:
-        assert core.last_future_BND is None
+        assert ctx.future_BND is None and core.last_future_BND is None
     else:
         torch.testing.assert_close(core.last_future_BND, ref.future_BND, atol=1e-6, rtol=1e-5)
+
+
+def test_public_velocity_integrates_to_the_decision_and_is_differentiable(wam, inputs):
+    """``context`` + ``velocity`` are the decision's own pieces: Euler over them is the decision, and a guided
+    sampler can differentiate the velocity in the action argument over the cached (gradient-free) context."""
+    core = FastPolicyCore(wam, None, InferenceOptions())
+    core.set_prompt(inputs["text"], inputs["mask"])
+    ctx = core.context(inputs["context"], inputs["state"])
+    manual = euler_sample(lambda x, i: core.velocity(x, i, ctx), inputs["noise"], core.options.steps)
+    torch.testing.assert_close(manual, core(inputs["context"], inputs["state"], inputs["noise"]), atol=0, rtol=0)
+    x = inputs["noise"].clone().requires_grad_(True)
+    v = core.velocity(x, 3, ctx)
+    (grad,) = torch.autograd.grad(v.square().sum(), x)
+    assert grad.shape == x.shape and grad.abs().sum() > 0
+    assert not any(p.grad is not None for p in core.parameters())
+    torch.testing.assert_close(core.velocity(inputs["noise"], 3, ctx), v.detach(), atol=1e-6, rtol=1e-6)
+
+
+def test_a_batch_of_cached_prompts_equals_each_prompt_alone(wam, inputs):
+    """Per-prompt caches stacked into one batch (a server's mixed clients) give each row's own decision."""
+    core = FastPolicyCore(wam, None, InferenceOptions())
+    rows = []
+    for b in range(2):
+        n = int(inputs["mask"][b].sum())
+        rows.append(core.prompt(inputs["text"][b : b + 1, :n], inputs["mask"][b : b + 1, :n]))
+    assert rows[0].mask_BL is None  # one prompt's valid tokens alone: no mask
+    stacked = Prompt.stack(rows)
+    torch.testing.assert_close(stacked.mask_BL, inputs["mask"], atol=0, rtol=0)
+    got = core(inputs["context"], inputs["state"], inputs["noise"], prompt=stacked)
+    torch.testing.assert_close(got, reference(wam, inputs), atol=1e-5, rtol=1e-5)
+    for b in range(2):
+        one = {k: inputs[k][b : b + 1] for k in ("context", "state", "noise")}
+        alone = core(one["context"], one["state"], one["noise"], prompt=rows[b])
+        torch.testing.assert_close(alone, got[b : b + 1], atol=1e-5, rtol=1e-5)
 
 
 @pytest.mark.parametrize("sdpa", ["math", "fused"])
@@ -90,7 +125,7 @@ def test_prompt_cache_follows_a_new_prompt(wam, inputs_factory):
     first, second = inputs_factory(wam, seed=3, padded=False), inputs_factory(wam, seed=4, padded=True)
     core = FastPolicyCore(wam, None, InferenceOptions())
     core.set_prompt(first["text"], first["mask"])  # all valid: the mask is dropped
-    assert core._prompt.mask_B11L is None
+    assert core._prompt.mask_BL is None and core._prompt.kv.predictor.mask_BL is None
     torch.testing.assert_close(core(first["context"], first["state"], first["noise"]), reference(wam, first))
     core.set_prompt(second["text"], second["mask"])
     got = core(second["context"], second["state"], second["noise"])
@@ -146,14 +181,34 @@ def test_host_to_device_probe():
     assert not probe.found
 
 
-def test_bf16_core_keeps_fp32_rope_coordinates(wam_factory):
-    """``Module.to(bf16)`` must not round the predictor's coordinates or RoPE tables (14x14 grid); nor does the core."""
+def test_bf16_model_keeps_fp32_rope_coordinates(wam_factory):
+    """``Module.to(bf16)`` must not round the predictor's coordinates or RoPE tables (14x14 grid)."""
     model = wam_factory(grid=(14, 14))
-    exact_cos, _ = head_rope_tables(model.predictor.coords_N3, model.predictor.cfg.head_dim)
     reference_cos = model.predictor.rope_cos.clone()
     model.to(torch.bfloat16)
     assert model.predictor.coords_N3.dtype == torch.float32 and model.predictor.rope_cos.dtype == torch.float32
-    torch.testing.assert_close(model.predictor.coords_N3, _token_coords(model.predictor), atol=0, rtol=0)
+    g = model.geometry
+    exact = grid_coords(range(g.context_tubelets + g.future_tubelets), g.views, g.grid, 16)
+    torch.testing.assert_close(model.predictor.coords_N3, exact, atol=0, rtol=0)
     torch.testing.assert_close(model.predictor.rope_cos, reference_cos, atol=0, rtol=0)
     core = FastPolicyCore(model, None, InferenceOptions(dtype="bfloat16"))
-    torch.testing.assert_close(core.rope_cos_N1d, exact_cos, atol=0, rtol=0)
+    assert core.model is model and core.model.predictor.rope_cos.dtype == torch.float32
+
+
+@pytest.mark.parametrize("name", ["vjepa2_1_tiny", "vjepa2_1_tiny_p16"])
+def test_encoder_token_coordinates_are_a_device_buffer(name):
+    """The V-JEPA encoder's RoPE coordinates come from a buffer on its device (no host copy per call: a CUDA graph
+    captures the encoder pass), equal the grid the encoder was trained on, and survive a bf16 cast exactly."""
+    encoder = build_encoder(name)
+    arch, grid = encoder.vit.arch, encoder.contract.grid
+    for tubelets in (range(1), range(3), range(1, 3)):
+        torch.testing.assert_close(encoder.token_coords(tubelets), grid_coords(tubelets, 1, grid, arch.canonical_grid),
+                                   atol=0, rtol=0)
+    meta = build_encoder(name, device="meta")
+    tokens = torch.zeros(1, grid[0] * grid[1], arch.dim, device="meta")
+    with HostToDeviceProbe("meta") as probe:
+        meta.blocks_forward(tokens, range(1))
+    assert not probe.found
+    cast = build_encoder(name).to(torch.bfloat16)
+    torch.testing.assert_close(cast.token_coords(range(2)), grid_coords(range(2), 1, grid, arch.canonical_grid),
+                               atol=0, rtol=0)

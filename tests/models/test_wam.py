@@ -19,7 +19,7 @@ def test_action_tokens_never_change_predictor_outputs_or_interface():
     batch = tiny_batch(model)
     out_a = _interface(model, batch)
     # the expert reads the interface; running it with different action inputs must not touch the predictor
-    cond = model.expert.condition_tokens(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK], batch[K.STATE])
+    cond = model.expert.condition_kv(model.expert.prompt_kv(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK]), batch[K.STATE])
     tau = torch.full((3,), 0.3)
     v1 = model.expert(torch.randn(3, CHUNK, ACTION_DIM), tau, out_a.interface, cond)
     v2 = model.expert(torch.randn(3, CHUNK, ACTION_DIM) * 5, tau, out_a.interface, cond)

@@ -178,13 +178,26 @@ class VJEPAEncoder(FrozenEncoder):
     def __init__(self, name: str, contract: PreprocessContract, arch: VJEPAArch, weights: str | None = None) -> None:
         super().__init__(name, contract, weights)
         self.vit = VJEPAViT(arch)
+        # (row, column) of one tubelet's tokens in the RoPE frame, integer (a dtype cast leaves it exact): the
+        # coordinates are built on the encoder's device, with no host copy per call (a CUDA graph can capture it)
+        grid_hw2 = grid_coords(range(1), 1, contract.grid, None)[:, 1:].long()
+        self.register_buffer("grid_hw2", grid_hw2, persistent=False)
 
     def embed(self, pixels_BCTHW: torch.Tensor) -> torch.Tensor:
         return self.vit.embed(pixels_BCTHW)
 
+    def token_coords(self, tubelets: range) -> torch.Tensor:
+        """(tubelet, row, column) RoPE coordinates (P*h*w, 3) fp32 of ``tubelets``: ``rope.grid_coords`` on device."""
+        (h, w), canonical = self.contract.grid, self.vit.arch.canonical_grid
+        rows, cols = self.grid_hw2.float().unbind(-1)
+        if canonical is not None:  # the same fp32 products as grid_coords
+            rows, cols = rows * ((canonical - 1) / max(h - 1, 1)), cols * ((canonical - 1) / max(w - 1, 1))
+        t = torch.arange(tubelets.start, tubelets.stop, device=rows.device, dtype=torch.float32)
+        t = t.repeat_interleave(h * w)
+        return torch.stack([t, rows.repeat(len(tubelets)), cols.repeat(len(tubelets))], dim=-1)
+
     def blocks_forward(self, tokens_BNM: torch.Tensor, tubelets: range) -> torch.Tensor:
-        coords = grid_coords(tubelets, 1, self.contract.grid, self.vit.arch.canonical_grid).to(tokens_BNM.device)
-        return self.vit.forward_tokens(tokens_BNM, coords)
+        return self.vit.forward_tokens(tokens_BNM, self.token_coords(tubelets))
 
     def load_official(self, path: Path) -> None:
         """Strict load of an official ``.pt``: ``checkpoint[arch.checkpoint_key]``, prefix ``module.backbone.``."""

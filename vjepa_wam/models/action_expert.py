@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vjepa_wam.models.cache import KV, ActionContext, ConditionKV, JointKV, TimeConditioning
 from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights, merge_heads, split_heads
 from vjepa_wam.models.predictor import Interface
 
@@ -83,23 +84,26 @@ class ExpertBlock(nn.Module):
         self.cross = CrossAttention(cfg.dim, cfg.cond_heads, cfg.head_dim)
         self.mlp = SwiGLU(cfg.dim, cfg.mlp_hidden)
 
+    def time_modulation(self, time_BM: torch.Tensor) -> torch.Tensor:
+        """(B, 1, 6 M) shift / scale / gate of the attention and the MLP at flow-time features ``time_BM``."""
+        return self.modulation(F.silu(time_BM))[:, None]
+
     def forward(
         self,
         x_BKM: torch.Tensor,
-        time_BM: torch.Tensor,
-        ctx_k: torch.Tensor,
-        ctx_v: torch.Tensor,
-        cond_BLM: torch.Tensor,
-        cond_mask_BL: torch.Tensor,
+        modulation_B16M: torch.Tensor,
+        joint: JointKV,
+        cond_kv: KV,
+        cond_mask_BL: torch.Tensor | None,
     ) -> torch.Tensor:
-        mod = self.modulation(F.silu(time_BM))[:, None].chunk(6, dim=-1)
-        shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = mod
+        """One block over precomputed inputs: ``modulation_B16M`` (:meth:`time_modulation`), this layer's joint
+        K/V holding the predictor interface, and its condition K/V (``CrossAttention.keys_values``)."""
+        shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = modulation_B16M.chunk(6, dim=-1)
         h = rms_norm(x_BKM) * (1 + scale_a) + shift_a
         q, k, v = (split_heads(t, self.heads) for t in self.qkv(h).chunk(3, dim=-1))
-        k = torch.cat([ctx_k.to(k.dtype), k], dim=2)  # Eq. 8: [R3D(K_c); K_a]
-        v = torch.cat([ctx_v.to(v.dtype), v], dim=2)
+        k, v = joint.with_actions(k, v)  # Eq. 8: [R3D(K_c); K_a], [V_c; V_a]
         x_BKM = x_BKM + gate_a * self.proj(merge_heads(F.scaled_dot_product_attention(q, k, v)))
-        x_BKM = x_BKM + self.cross(self.cond_norm(x_BKM), cond_BLM, cond_mask_BL)
+        x_BKM = x_BKM + self.cross(self.cond_norm(x_BKM), cond_kv, cond_mask_BL)
         h = rms_norm(x_BKM) * (1 + scale_m) + shift_m
         return x_BKM + gate_m * self.mlp(h)
 
@@ -126,28 +130,59 @@ class ActionExpert(nn.Module):
             nn.init.zeros_(lin.weight)
             nn.init.zeros_(lin.bias)
 
-    def condition_tokens(
-        self, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor, state_BS: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Projected condition sequence; independent of tau, so samplers compute it once per decision."""
-        return self.condition(text_BLE, text_mask_BL, state_BS)
+    def prompt_kv(self, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor | None) -> ConditionKV:
+        """Per-layer text K/V of an instruction (cacheable per prompt); ``text_mask_BL`` None: all tokens valid."""
+        return self.condition.prompt_kv([b.cross for b in self.blocks], text_BLE, text_mask_BL)
+
+    def condition_kv(self, prompt: ConditionKV, state_BS: torch.Tensor) -> ConditionKV:
+        """Per-layer [text; state] K/V; independent of tau, so samplers compute it once per decision."""
+        return self.condition.condition_kv([b.cross for b in self.blocks], prompt, state_BS)
+
+    def time_conditioning(self, tau_B: torch.Tensor) -> TimeConditioning:
+        """Every block's modulation and the output norm's at flow times ``tau_B`` (one row per time)."""
+        dtype = self.time_mlp[0].weight.dtype
+        time = self.time_mlp(timestep_embedding(tau_B, self.cfg.time_embed_dim).to(dtype))
+        final = self.final_modulation(F.silu(time))[:, None]
+        return TimeConditioning([b.time_modulation(time) for b in self.blocks], final)
+
+    def time_schedule(self, steps: int, device: torch.device | str | None = None) -> list[TimeConditioning]:
+        """The modulations of the Euler schedule tau_i = i / steps, i < steps (each broadcasts over the batch)."""
+        device = self.pos_embed.device if device is None else device
+        dt = 1.0 / steps
+        tau_G = torch.tensor([i * dt for i in range(steps)], dtype=torch.float32, device=device)
+        both = self.time_conditioning(tau_G)
+        return [TimeConditioning([m[i : i + 1] for m in both.blocks], both.final[i : i + 1]) for i in range(steps)]
+
+    def velocity(
+        self,
+        noisy_BKA: torch.Tensor,
+        time: TimeConditioning,
+        context: ActionContext,
+        action_mask_BKA: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Velocity (B, K, A) at the noisy chunk over a cached context (:meth:`WorldActionModel.action_context`).
+
+        The one evaluation of the velocity field: training, ``predict_actions``' Euler loop, the optimized core and
+        guided samplers all call it.  Differentiable in ``noisy_BKA`` (the context is read, never written).
+        """
+        if len(context.joint) != len(self.blocks):
+            raise ValueError(f"interface has {len(context.joint)} layers, the expert has {len(self.blocks)}")
+        mask = torch.ones_like(noisy_BKA) if action_mask_BKA is None else action_mask_BKA.to(noisy_BKA.dtype)
+        x = self.action_in(torch.cat([noisy_BKA, mask], dim=-1)) + self.pos_embed
+        cond = context.cond
+        for block, mod, joint, kv in zip(self.blocks, time.blocks, context.joint, cond.layers):
+            x = block(x, mod, joint, kv, cond.mask_BL)
+        shift, scale = time.final.chunk(2, dim=-1)
+        return self.out(rms_norm(x) * (1 + scale) + shift)
 
     def forward(
         self,
         noisy_BKA: torch.Tensor,
         tau_B: torch.Tensor,
         interface: Interface,
-        cond: tuple[torch.Tensor, torch.Tensor],
+        cond: ConditionKV,
         action_mask_BKA: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """Velocity (B, K, A).  ``cond`` comes from :meth:`condition_tokens`."""
-        if len(interface) != len(self.blocks):
-            raise ValueError(f"interface has {len(interface)} layers, the expert has {len(self.blocks)}")
-        mask = torch.ones_like(noisy_BKA) if action_mask_BKA is None else action_mask_BKA.to(noisy_BKA.dtype)
-        x = self.action_in(torch.cat([noisy_BKA, mask], dim=-1)) + self.pos_embed
-        time = self.time_mlp(timestep_embedding(tau_B, self.cfg.time_embed_dim).to(x.dtype))
-        cond_BLM, cond_mask_BL = cond
-        for block, (ctx_k, ctx_v) in zip(self.blocks, interface):
-            x = block(x, time, ctx_k, ctx_v, cond_BLM, cond_mask_BL)
-        shift, scale = self.final_modulation(F.silu(time))[:, None].chunk(2, dim=-1)
-        return self.out(rms_norm(x) * (1 + scale) + shift)
+        """Velocity (B, K, A) at per-sample flow times ``tau_B`` (training); ``cond`` from :meth:`condition_kv`."""
+        context = ActionContext([JointKV(k, v) for k, v in interface], cond)
+        return self.velocity(noisy_BKA, self.time_conditioning(tau_B), context, action_mask_BKA)

@@ -43,11 +43,10 @@ def masked_mse(pred_BKA: torch.Tensor, target_BKA: torch.Tensor, mask_BKA: torch
 
 
 def euler_sample(
-    velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], noise_BKA: torch.Tensor, steps: int = 10
+    velocity: Callable[[torch.Tensor, int], torch.Tensor], noise_BKA: torch.Tensor, steps: int = 10
 ) -> torch.Tensor:
-    """Integrate ``velocity(a_tau, tau_B)`` from tau = 0 (noise) to tau = 1 with ``steps`` Euler steps."""
+    """Integrate ``velocity(a_tau, i)`` (at tau_i = i / steps) from tau = 0 (noise) to 1 with ``steps`` Euler steps."""
     x, dt = noise_BKA, 1.0 / steps
     for i in range(steps):
-        tau = torch.full((x.shape[0],), i * dt, device=x.device, dtype=torch.float32)
-        x = x + dt * velocity(x, tau)
+        x = x + dt * velocity(x, i)
     return x

@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from vjepa_wam.models.cache import KV, ConditionKV
 from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights, merge_heads, split_heads
 from vjepa_wam.models.rope import apply_rope, grid_coords, rope_tables, view_index
 
@@ -115,16 +116,27 @@ class PredictorBlock(nn.Module):
         x_BNM: torch.Tensor,
         rope: tuple[torch.Tensor, torch.Tensor],
         n_context: int,
-        cond_BLM: torch.Tensor,
-        cond_mask_BL: torch.Tensor,
+        cond_kv: KV,
+        cond_mask_BL: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns the updated tokens and the interface (K with RoPE, V) at the context positions."""
+        """Returns the updated tokens and the interface (K with RoPE, V) at the context positions.
+
+        ``cond_kv`` is this block's condition K/V (:meth:`CrossAttention.keys_values`).
+        """
         q, k, v = (split_heads(t, self.heads) for t in self.qkv(self.norm1(x_BNM)).chunk(3, dim=-1))
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         x_BNM = x_BNM + self.proj(merge_heads(F.scaled_dot_product_attention(q, k, v)))
-        x_BNM = x_BNM + self.cross(self.norm2(x_BNM), cond_BLM, cond_mask_BL)
+        x_BNM = x_BNM + self.cross(self.norm2(x_BNM), cond_kv, cond_mask_BL)
         x_BNM = x_BNM + self.mlp(self.norm3(x_BNM))
         return x_BNM, k[:, :, :n_context], v[:, :, :n_context]
+
+    def context_kv(self, x_ctx_BNM: torch.Tensor, rope_ctx: tuple[torch.Tensor, torch.Tensor]) -> KV:
+        """The interface alone (K with RoPE, V of the context tokens), as :meth:`forward` returns it: all that the
+        expert reads of the last block when the future latents are not decoded."""
+        inner = self.proj.in_features
+        bias = None if self.qkv.bias is None else self.qkv.bias[inner:]
+        k, v = F.linear(self.norm1(x_ctx_BNM), self.qkv.weight[inner:], bias).chunk(2, dim=-1)
+        return apply_rope(split_heads(k, self.heads), *rope_ctx), split_heads(v, self.heads)
 
 
 class FuturePredictor(nn.Module):
@@ -191,18 +203,38 @@ class FuturePredictor(nn.Module):
             x = torch.cat([x, queries.to(x.dtype)], dim=1)
         return x + self.view_embed[self.views_N].to(x.dtype)
 
+    def prompt_kv(self, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor | None) -> ConditionKV:
+        """Per-layer text K/V of an instruction (cacheable per prompt); ``text_mask_BL`` None: all tokens valid."""
+        return self.condition.prompt_kv([b.cross for b in self.blocks], text_BLE, text_mask_BL)
+
+    def condition_kv(self, prompt: ConditionKV, state_BS: torch.Tensor) -> ConditionKV:
+        """Per-layer [text; state] K/V of one decision."""
+        return self.condition.condition_kv([b.cross for b in self.blocks], prompt, state_BS)
+
+    def run(self, context_BND: torch.Tensor, cond: ConditionKV, decode_future: bool = True) -> PredictorOutput:
+        """The predictor pass over precomputed condition K/V.
+
+        ``decode_future=False`` stops at the last block's interface (:meth:`PredictorBlock.context_kv`): its
+        attention output, cross-attention and MLP, the final norm and the future head feed only the decoded
+        future latents, which are then None.
+        """
+        x = self.embed_tokens(context_BND)
+        interface: Interface = []
+        rope, nc = (self.rope_cos, self.rope_sin), self.n_context
+        full = self.blocks if decode_future else self.blocks[:-1]
+        for block, kv in zip(full, cond.layers):
+            if self.cfg.grad_checkpointing and self.training:
+                x, k, v = checkpoint(block, x, rope, nc, kv, cond.mask_BL, use_reentrant=False)
+            else:
+                x, k, v = block(x, rope, nc, kv, cond.mask_BL)
+            interface.append((k, v))
+        if not decode_future:
+            interface.append(self.blocks[-1].context_kv(x[:, :nc], (self.rope_cos[:nc], self.rope_sin[:nc])))
+            return PredictorOutput(None, interface)
+        future = self.out_proj(self.norm(x[:, nc:])) if self.cfg.future_queries else None
+        return PredictorOutput(future, interface)
+
     def forward(
         self, context_BND: torch.Tensor, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor, state_BS: torch.Tensor
     ) -> PredictorOutput:
-        cond, cond_mask = self.condition(text_BLE, text_mask_BL, state_BS)
-        x = self.embed_tokens(context_BND)
-        interface: Interface = []
-        rope = (self.rope_cos, self.rope_sin)
-        for block in self.blocks:
-            if self.cfg.grad_checkpointing and self.training:
-                x, k, v = checkpoint(block, x, rope, self.n_context, cond, cond_mask, use_reentrant=False)
-            else:
-                x, k, v = block(x, rope, self.n_context, cond, cond_mask)
-            interface.append((k, v))
-        future = self.out_proj(self.norm(x[:, self.n_context :])) if self.cfg.future_queries else None
-        return PredictorOutput(future, interface)
+        return self.run(context_BND, self.condition_kv(self.prompt_kv(text_BLE, text_mask_BL), state_BS))

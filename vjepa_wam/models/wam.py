@@ -17,6 +17,7 @@ from torch import nn
 
 from vjepa_wam import constants as K
 from vjepa_wam.models.action_expert import ActionExpert, ActionExpertConfig
+from vjepa_wam.models.cache import ActionContext, JointKV, PromptKV
 from vjepa_wam.models.flow import euler_sample, interpolate, masked_mse, sample_tau
 from vjepa_wam.models.predictor import FuturePredictor, PredictorConfig, TokenGeometry
 
@@ -78,7 +79,7 @@ class WorldActionModel(nn.Module):
         b = actions.shape[0]
         noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
         tau = sample_tau(b, actions.device, generator)
-        cond = self.expert.condition_tokens(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK], batch[K.STATE])
+        cond = self.expert.condition_kv(self.expert.prompt_kv(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK]), batch[K.STATE])
         velocity = self.expert(interpolate(actions, noise, tau), tau, pred.interface, cond, mask)
         l_action = masked_mse(velocity, actions - noise, mask)
         if pred.future_BND is None:
@@ -86,6 +87,23 @@ class WorldActionModel(nn.Module):
         else:
             l_future = future_l1(pred.future_BND, batch[K.TARGET_LATENTS])
         return WAMLosses(l_action, l_future, l_action + lambda_future * l_future, pred.future_BND)
+
+    def prompt_kv(self, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor | None) -> PromptKV:
+        """An instruction's text K/V for every predictor and expert layer (what a prompt cache keeps)."""
+        return PromptKV(self.predictor.prompt_kv(text_BLE, text_mask_BL), self.expert.prompt_kv(text_BLE, text_mask_BL))
+
+    def action_context(
+        self, context_BND: torch.Tensor, state_BS: torch.Tensor, prompt: PromptKV, decode_future: bool = True
+    ) -> ActionContext:
+        """Imagine: one predictor pass and the expert's condition K/V, cached for every Euler step of a decision.
+
+        Under ``torch.no_grad`` each layer's interface sits in a joint K/V buffer with room for the chunk's
+        action K/V (:class:`JointKV`); ``decode_future=False`` skips the future head (``future_BND`` None).
+        """
+        pred = self.predictor.run(context_BND, self.predictor.condition_kv(prompt.predictor, state_BS), decode_future)
+        chunk = None if torch.is_grad_enabled() else self.expert.chunk
+        joint = [JointKV(k, v, chunk) for k, v in pred.interface]
+        return ActionContext(joint, self.expert.condition_kv(prompt.expert, state_BS), pred.future_BND)
 
     @torch.no_grad()
     def predict_actions(
@@ -105,10 +123,11 @@ class WorldActionModel(nn.Module):
         b = context_BND.shape[0]
         if noise_BKA is None:
             noise_BKA = torch.randn(b, self.expert.chunk, self.expert.action_dim, device=context_BND.device)
-        cond = self.expert.condition_tokens(text_BLE, text_mask_BL, state_BS)
+        prompt = self.prompt_kv(text_BLE, text_mask_BL)
+        schedule = self.expert.time_schedule(steps, noise_BKA.device)
 
-        def interface():
-            return self.predictor(context_BND, text_BLE, text_mask_BL, state_BS).interface
+        def context() -> ActionContext:
+            return self.action_context(context_BND, state_BS, prompt)
 
-        cache = interface() if cached else None
-        return euler_sample(lambda x, tau: self.expert(x, tau, cache or interface(), cond), noise_BKA, steps)
+        cache = context() if cached else None
+        return euler_sample(lambda x, i: self.expert.velocity(x, schedule[i], cache or context()), noise_BKA, steps)
