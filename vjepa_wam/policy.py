@@ -1,8 +1,11 @@
-"""The trainer-side rollout policy: simulator requests -> one batched imagine-then-act forward pass.
+"""The policy of a trained model: simulator requests (or served observations) -> one batched imagine-then-act pass.
 
 ``WAMPolicy.act(requests)`` stacks the [past, current] frames of every view of every pending request into one
-uint8 clip (B, V, 2, C, H, W), runs the frozen encoder's context call, the predictor once and the expert's Euler
-steps, and returns denormalized action chunks.  Instruction embeddings are computed once per distinct prompt.
+uint8 clip (B, V, 2, C, H, W), preprocesses it for the frozen encoder and runs the inference core
+(:class:`vjepa_wam.models.inference.FastPolicyCore`: the encoder's context pass, the predictor once, the expert's
+Euler steps), and returns denormalized action chunks.  Each distinct instruction is embedded once and its text K/V
+cached.  The policy is built from plain parts (model, encoders, normalizer, views): from a LightningModule, a
+checkpoint (read without the LightningModule) or an exported folder.
 The flow-matching noise of each chunk comes from its episode's own generator (:class:`EpisodeNoise`), so an
 evaluation is reproducible: the same checkpoint, seed and episodes give the same rollouts whatever the number of
 simulator workers and however their requests were batched.
@@ -14,9 +17,16 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
+
+from vjepa_wam.data.normalization import Normalizer
+from vjepa_wam.encoders.base import FrozenEncoder
+from vjepa_wam.models.inference import FastPolicyCore, InferenceOptions, Prompt
+from vjepa_wam.models.wam import WorldActionModel
+from vjepa_wam.serve.config import PolicyConfig, read_checkpoint
 
 
 class EpisodeNoise:
@@ -47,92 +57,142 @@ class EpisodeNoise:
 
 
 class WAMPolicy:
-    """Implements the ``vjepa_wam.sim.base.Policy`` protocol for a trained :class:`WorldActionTraining`.
+    """Implements the ``vjepa_wam.sim.base.Policy`` protocol for a trained :class:`WorldActionModel`, built from
+    plain parts; one batched decision runs the inference core (:class:`FastPolicyCore`).
 
     Args:
-        module: the LightningModule (its model, frozen encoder, text encoder identity, normalizer, views).
-        device: where to run; None = the module's device.
+        model: the trained world-action model.
+        encoder: its frozen visual encoder.
+        text_encoder: its frozen text encoder (instruction embeddings, cached per distinct prompt).
+        normalizer: the training data's state / action normalization.
+        views: camera names in model order.
+        euler_steps: Euler steps of the sampler.
+        blind: zero every visual latent (the blind control; the encoder is not run).
+        device: where to run; None = the model's device.
         noise_seed: seed of the per-episode flow noise (:class:`EpisodeNoise`); None draws from torch's global
             generator (rollouts then differ from run to run).
+        options: inference-core switches (``steps`` is set to ``euler_steps``); None: fp32, every exact rewrite.
+        past_offset: control steps between the past and the current frame the model expects (metadata only).
     """
 
-    def __init__(self, module, device: torch.device | str | None = None, noise_seed: int | None = 0) -> None:
-        from vjepa_wam.data.normalization import Normalizer
+    def __init__(
+        self,
+        model: WorldActionModel,
+        encoder: FrozenEncoder,
+        text_encoder,
+        normalizer: Normalizer,
+        views: Sequence[str],
+        euler_steps: int = 10,
+        blind: bool = False,
+        device: torch.device | str | None = None,
+        noise_seed: int | None = 0,
+        options: InferenceOptions | None = None,
+        past_offset: int = 4,
+    ) -> None:
+        if model.geometry.context_tubelets != 1:
+            raise ValueError("rollouts observe one context tubelet ([past, current] frames per view)")
+        if len(views) != model.geometry.views:
+            raise ValueError(f"views {list(views)} do not match the model's {model.geometry.views} views")
+        self.device = torch.device(device) if device is not None else next(model.parameters()).device
+        self.encoder = encoder.to(self.device)
+        self.text_encoder = text_encoder.to(self.device)
+        self.normalizer, self.views, self.blind, self.past_offset = normalizer, list(views), blind, past_offset
+        options = (options or InferenceOptions()).replace(steps=euler_steps)
+        self.core = FastPolicyCore(model.to(self.device), None if blind else self.encoder, options)
+        self._prompts: dict[str, Prompt] = {}
+        expert = model.expert
+        self.chunk, self.action_dim, self.state_dim = expert.chunk, expert.action_dim, normalizer.state_dim
+        self.noise = None if noise_seed is None else EpisodeNoise(noise_seed, (self.chunk, self.action_dim))
+
+    @property
+    def image_size(self) -> int:
+        return self.encoder.contract.resolution
+
+    @classmethod
+    def from_module(cls, module, noise_seed: int | None = 0) -> WAMPolicy:
+        """The policy of a world-action LightningModule (its model, frozen encoder, identity and statistics)."""
         from vjepa_wam.text import build_text_encoder
 
         if module.normalizer_state is None:
             raise ValueError("the module carries no normalization statistics (train it with a datamodule first)")
-        if module.hparams.context_tubelets != 1:
-            raise ValueError("rollouts observe one context tubelet ([past, current] frames per view)")
-        self.module = module
-        self.device = torch.device(device) if device is not None else module.device
-        self.normalizer = Normalizer.from_state_dict(module.normalizer_state)
         hp = module.hparams
-        self.text_encoder = build_text_encoder(hp.text_encoder, hp.text_encoder_path, device=self.device)
-        self._text_cache: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
-        expert = module.model.expert
-        self.noise = None if noise_seed is None else EpisodeNoise(noise_seed, (expert.chunk, expert.action_dim))
+        text = build_text_encoder(hp.text_encoder, hp.text_encoder_path, device=module.device)
+        return cls(module.model, module.frozen_encoder, text, Normalizer.from_state_dict(module.normalizer_state),
+                   module.views, hp.euler_steps, hp.blind, module.device, noise_seed)
 
     @classmethod
-    def from_module(cls, module, noise_seed: int | None = 0) -> WAMPolicy:
-        return cls(module, noise_seed=noise_seed)
+    def from_config(cls, config: PolicyConfig, state_dict: dict[str, torch.Tensor], device: str = "cpu",
+                    noise_seed: int | None = 0, options: InferenceOptions | None = None) -> WAMPolicy:
+        """The policy of a :class:`PolicyConfig` and its model weights (loaded strictly)."""
+        model = config.build_model()
+        model.load_state_dict(state_dict, strict=True)
+        return cls(model.eval(), config.build_encoder(device), config.build_text_encoder(device),
+                   config.build_normalizer(), config.views, config.euler_steps, config.blind, device, noise_seed,
+                   options, config.past_offset)
 
     @classmethod
-    def from_checkpoint(cls, path: str, device: str = "cpu", noise_seed: int | None = 0) -> WAMPolicy:
-        from vjepa_wam.modules import WorldActionTraining
+    def from_checkpoint(cls, path: str | Path, device: str = "cpu", noise_seed: int | None = 0,
+                        options: InferenceOptions | None = None) -> WAMPolicy:
+        """The policy of a world-action Lightning checkpoint (read without the LightningModule)."""
+        return cls.from_config(*read_checkpoint(path), device=device, noise_seed=noise_seed, options=options)
 
-        module = WorldActionTraining.load_from_checkpoint(path, map_location=device)
-        return cls(module.eval(), device, noise_seed)
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, device: str = "cpu", noise_seed: int | None = 0,
+                        options: InferenceOptions | None = None) -> WAMPolicy:
+        """The policy of an exported folder (``vjepa-wam export``: safetensors + config.json), loaded strictly."""
+        from vjepa_wam.serve.export import read_export
 
-    def _text(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
-        missing = [p for p in dict.fromkeys(prompts) if p not in self._text_cache]
-        if missing:
-            tokens, mask = self.text_encoder.encode(list(missing))
-            for i, p in enumerate(missing):
-                n = int(mask[i].sum())
-                self._text_cache[p] = (tokens[i, :n].float(), mask[i, :n])
-        length = max(self._text_cache[p][0].shape[0] for p in prompts)
-        dim = self._text_cache[prompts[0]][0].shape[-1]
-        tokens_BLE = torch.zeros(len(prompts), length, dim)
-        mask_BL = torch.zeros(len(prompts), length, dtype=torch.bool)
-        for i, p in enumerate(prompts):
-            t, m = self._text_cache[p]
-            tokens_BLE[i, : t.shape[0]], mask_BL[i, : m.shape[0]] = t.cpu(), m.cpu()
-        return tokens_BLE.to(self.device), mask_BL.to(self.device)
+        return cls.from_config(*read_export(directory), device=device, noise_seed=noise_seed, options=options)
+
+    # -- one batched decision ----------------------------------------------------------------------------
+    def prompt(self, instructions: Sequence[str]) -> Prompt:
+        """The core's prompt batch; each distinct instruction is embedded once, alone (batch-independent)."""
+        for text in dict.fromkeys(instructions):
+            if text not in self._prompts:
+                tokens, mask = self.text_encoder.encode([text])
+                n = int(mask[0].sum())
+                self._prompts[text] = self.core.prompt(tokens[:, :n].float(), None)
+        return Prompt.stack([self._prompts[t] for t in instructions])
+
+    def pixels(self, video_BVTCHW: torch.Tensor) -> torch.Tensor:
+        """uint8 clips (B, V, 2, C, H, W) of any size -> the encoder's input (B*V, C, T', R, R) on the device."""
+        return self.encoder.preprocess(video_BVTCHW.to(self.device))
+
+    @torch.no_grad()
+    def decide(self, pixels_XCTHW: torch.Tensor, state_BS: np.ndarray, instructions: Sequence[str],
+               noise_BKA: torch.Tensor | None = None) -> np.ndarray:
+        """Raw (denormalized) action chunks (B, K, A) from preprocessed pixels, raw states and instructions."""
+        state = self.normalizer.normalize_state(torch.as_tensor(np.asarray(state_BS, dtype=np.float32)))
+        state = state.float().to(self.device)
+        if self.blind:
+            g = self.core.model.geometry
+            inputs = torch.zeros(len(instructions), g.context_tokens, self.encoder.contract.dim, device=self.device)
+        else:
+            inputs = pixels_XCTHW
+        noise = None if noise_BKA is None else noise_BKA.to(self.device)
+        actions = self.core(inputs, state, noise, prompt=self.prompt(instructions))
+        return self.normalizer.denormalize_actions(actions.cpu()).numpy()
 
     def _video(self, requests) -> torch.Tensor:
-        """(B, V, 2, C, H, W) uint8 in the module's view order (by name, else by position)."""
-        views = self.module.views
+        """(B, V, 2, C, H, W) uint8 in the model's view order (by name, else by position)."""
         clips = []
         for r in requests:
             cams = list(r.frames)
-            names = views if all(v in r.frames for v in views) else cams
-            if len(names) != len(views):
+            names = self.views if all(v in r.frames for v in self.views) else cams
+            if len(names) != len(self.views):
                 raise ValueError(
-                    f"request of episode {r.episode_id} has cameras {cams}, the model expects views {views}"
+                    f"request of episode {r.episode_id} has cameras {cams}, the model expects views {self.views}"
                 )
             clips.append(np.stack([r.frames[n] for n in names]))  # (V, 2, H, W, 3)
-        video = torch.from_numpy(np.stack(clips)).permute(0, 1, 2, 5, 3, 4)
-        return video.contiguous().to(self.device)
+        return torch.from_numpy(np.stack(clips)).permute(0, 1, 2, 5, 3, 4).contiguous()
 
-    @torch.no_grad()
     def act(self, requests) -> list[np.ndarray]:
         if not requests:
             return []
-        module = self.module
-        batch = {"video": self._video(requests)}
-        text, text_mask = self._text([r.instruction for r in requests])
-        state = torch.from_numpy(np.stack([np.asarray(r.state, dtype=np.float32) for r in requests]))
-        state = self.normalizer.normalize_state(state).float().to(self.device)
-        enc = module.frozen_encoder
-        context = enc.encode_context(batch["video"], 1).float()
-        if module.hparams.blind:
-            context = torch.zeros_like(context)
-        noise = None if self.noise is None else self.noise.draw([r.episode_id for r in requests]).to(self.device)
-        actions = module.model.predict_actions(context, text, text_mask, state, steps=module.hparams.euler_steps,
-                                               noise_BKA=noise)
-        actions = self.normalizer.denormalize_actions(actions.float().cpu())
-        return [a.numpy() for a in actions]
+        noise = None if self.noise is None else self.noise.draw([r.episode_id for r in requests])
+        pixels = None if self.blind else self.pixels(self._video(requests))
+        states = np.stack([np.asarray(r.state, dtype=np.float32) for r in requests])
+        return list(self.decide(pixels, states, [r.instruction for r in requests], noise))
 
 
 class TemporalEnsemble:
