@@ -17,7 +17,7 @@ import yaml
 
 from vjepa_wam.modules.base import CKPT_KEY
 
-EXTRA_COMMANDS = ("info", "encoders")
+EXTRA_COMMANDS = ("info", "encoders", "serve", "export")
 
 
 def _load_yaml_configs(paths: list[str]) -> dict:
@@ -109,6 +109,20 @@ def _encoders(argv: list[str]) -> None:
               f"{r['grid'][0]}x{r['grid'][1]:<4} {str(r['frames_per_tubelet']):<7} {r['weight_format']}")
 
 
+def _deploy(command: str, argv: list[str]) -> None:
+    """``serve`` / ``export`` (``vjepa_wam.serve``), given the run's merged ``--config`` YAML when named."""
+    import importlib
+
+    peek = argparse.ArgumentParser(add_help=False)
+    peek.add_argument("--config", action="append")
+    known, _ = peek.parse_known_args(argv)
+    module = importlib.import_module(f"vjepa_wam.serve.{'server' if command == 'serve' else 'export'}")
+    try:
+        module.main(argv, _load_yaml_configs(known.config) if known.config else None)
+    except (ValueError, FileNotFoundError) as err:  # a bad input: one line, no traceback
+        sys.exit(f"vjepa-wam {command}: error: {err}")
+
+
 def _checkpoint_stage(path: str) -> str | None:
     import torch
 
@@ -172,8 +186,11 @@ def run_cli(argv: list[str] | None = None):
     os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
     if not argv or argv[0] in ("-h", "--help"):
         print("vjepa-wam {fit,validate,test,predict} (LightningCLI, below) | info --config C [--json] | "
-              "encoders [--json]\n")
+              "encoders [--json] | serve (--ckpt_path X | --model DIR) | export --ckpt_path X --out DIR\n")
     if argv and argv[0] in EXTRA_COMMANDS:
+        if argv[0] in ("serve", "export"):
+            _deploy(argv[0], argv[1:])
+            return
         {"info": _info, "encoders": _encoders}[argv[0]](argv[1:])
         return
     from lightning import LightningDataModule, LightningModule

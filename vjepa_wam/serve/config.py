@@ -173,3 +173,24 @@ def read_config(path: str | Path) -> PolicyConfig:
     if not path.is_file():
         raise FileNotFoundError(f"policy config not found: {path}")
     return PolicyConfig.from_dict(json.loads(path.read_text()), str(path))
+
+
+def check_run_config(config: PolicyConfig, run: dict[str, Any], source: str) -> PolicyConfig:
+    """``config`` checked against a run's merged YAML (``--config`` files): every model setting the YAML names must
+    be the checkpoint's (one clear error naming the field otherwise); the data's ``clip_offsets`` give the past
+    frame's offset.  Returns the config with that offset."""
+    model = (run.get("model") or {}).get("init_args") or {}
+    ours = {"encoder": config.encoder, "text_encoder": config.text_encoder, "views": config.views,
+            "state_dim": config.state_dim, "action_dim": config.action_dim, "chunk": config.chunk,
+            "context_tubelets": config.context_tubelets, "future_tubelets": config.future_tubelets,
+            "blind": config.blind}  # fmt: skip
+    differ = [f"model.init_args.{k}: config {model[k]!r}, checkpoint {v!r}" for k, v in ours.items()
+              if k in model and model[k] != v]
+    if differ:
+        raise ValueError(f"{source} does not describe this checkpoint: " + "; ".join(differ))
+    offsets = ((run.get("data") or {}).get("init_args") or {}).get("clip_offsets")
+    if offsets:
+        if offsets[0] >= 0 or 0 not in offsets:
+            raise ValueError(f"{source}: data.init_args.clip_offsets {offsets} has no past frame before 0")
+        return dataclasses.replace(config, past_offset=-int(offsets[0]))
+    return config
