@@ -11,7 +11,6 @@ from pathlib import Path
 
 import pytest
 
-
 pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
 CLIENT_SCRIPT = Path(__file__).with_name("openpi_client_script.py")
@@ -23,7 +22,8 @@ def openpi_python(request) -> Path:
     it, so it gets its own venv), built once and kept in pytest's cache."""
     venv = request.config.cache.mkdir("openpi_client_0_1_2")
     python = venv / "bin" / "python"
-    if python.exists() and subprocess.run([python, "-c", "import openpi_client.websocket_client_policy"]).returncode == 0:
+    probe = [python, "-c", "import openpi_client.websocket_client_policy"]
+    if python.exists() and subprocess.run(probe).returncode == 0:
         return python
     subprocess.run(["python3", "-m", "venv", "--clear", str(venv)], check=True)
     subprocess.run([python, "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True)
@@ -40,7 +40,8 @@ def test_openpi_client_gets_actions_errors_and_batches(tiny_checkpoint, openpi_p
         assert run.returncode == 0, run.stderr[-3000:]
         out = json.loads(run.stdout.splitlines()[-1])
     meta = out["metadata"]
-    assert meta["views"] == ["agentview", "wrist"] and (meta["chunk"], meta["action_dim"], meta["state_dim"]) == (16, 7, 8)
+    assert meta["views"] == ["agentview", "wrist"]
+    assert (meta["chunk"], meta["action_dim"], meta["state_dim"]) == (16, 7, 8)
     assert meta["expected_keys"] == ["observation/image", "observation/wrist_image", "observation/state", "prompt"]
     assert meta["past_image_keys"] == {"agentview": "observation/image_past", "wrist": "observation/wrist_image_past"}
     assert out["actions"] == {"shape": [16, 7], "dtype": "float32", "finite": True}

@@ -121,7 +121,8 @@ def main(argv: Sequence[str] | None = None, run_config: dict[str, Any] | None = 
     ap = argparse.ArgumentParser(prog="vjepa-wam export", description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt_path", required=True, help="world-action training checkpoint")
     ap.add_argument("--out", required=True, help="output folder (model.safetensors, config.json, README.md)")
-    ap.add_argument("--config", action="append", default=[], help="the run's YAML config(s): checked, named in the card")
+    ap.add_argument("--config", action="append", default=[],
+                    help="the run's YAML config(s): checked against the checkpoint, its data named in the card")
     ap.add_argument("--eval-json", default=None, help="an evaluation summary (results/demo/eval.json) for the card")
     args = ap.parse_args(argv)
     out = export(args.ckpt_path, args.out, args.eval_json, run_config, " ".join(args.config))
