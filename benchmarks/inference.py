@@ -1,4 +1,5 @@
-"""Median latency of ``predict_actions`` with the cached interface vs the naive sampler (CPU-sized config).
+"""Median latency of ``predict_actions`` with the cached interface vs the naive sampler (CPU-sized config), the
+two called in turn (interleaved) in one run.
 
 The naive sampler reruns the predictor at every Euler step; the cached one runs it once per decision, so the
 speed-up approaches ``euler_steps`` when the predictor dominates.  Writes benchmarks/results/inference_cpu.json.
@@ -48,15 +49,19 @@ def build() -> tuple[WorldActionModel, tuple]:
     return model, args
 
 
-def median_ms(fn, repeats: int, warmup: int = 3) -> float:
+def interleaved_ms(fns: dict, repeats: int, warmup: int = 2) -> dict[str, float]:
+    """Median wall time (ms) of each function, called in turn (one call of each per round, so that a machine's
+    drifting speed touches all of them alike)."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def main() -> None:
@@ -69,8 +74,11 @@ def main() -> None:
     model, inputs = build()
     noise = torch.randn(CONFIG["batch"], CONFIG["chunk"], CONFIG["action_dim"])
     steps = args.euler_steps
-    cached = median_ms(lambda: model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=True), args.repeats)
-    naive = median_ms(lambda: model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=False), args.repeats)
+    medians = interleaved_ms({
+        "cached": lambda: model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=True),
+        "naive": lambda: model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=False),
+    }, args.repeats)  # fmt: skip
+    cached, naive = medians["cached"], medians["naive"]
     a = model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=True)
     b = model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=False)
     payload = {

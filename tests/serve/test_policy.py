@@ -32,11 +32,11 @@ def reference_actions(module, policy: WAMPolicy, batch: list[PolicyRequest]) -> 
     return policy.normalizer.denormalize_actions(actions).numpy()
 
 
-def test_checkpoint_policy_equals_predict_actions(tiny_checkpoint):
-    module = WorldActionTraining.load_from_checkpoint(tiny_checkpoint, map_location="cpu").eval()
+def test_checkpoint_policy_equals_predict_actions(tiny_layout_checkpoint):
+    module = WorldActionTraining.load_from_checkpoint(tiny_layout_checkpoint, map_location="cpu").eval()
     batch = requests(3)
-    got = np.stack(WAMPolicy.from_checkpoint(tiny_checkpoint).act(batch))
-    expected = reference_actions(module, WAMPolicy.from_checkpoint(tiny_checkpoint), batch)
+    got = np.stack(WAMPolicy.from_checkpoint(tiny_layout_checkpoint).act(batch))
+    expected = reference_actions(module, WAMPolicy.from_checkpoint(tiny_layout_checkpoint), batch)
     assert got.shape == (3, 16, 7) and np.isfinite(got).all()
     np.testing.assert_allclose(got, expected, atol=1e-5, rtol=1e-5)
     assert np.abs(got[0] - got[2]).max() > 1e-3  # same prompt, other frames and noise: another chunk
@@ -44,20 +44,20 @@ def test_checkpoint_policy_equals_predict_actions(tiny_checkpoint):
     np.testing.assert_allclose(np.stack(from_module), got, atol=1e-6, rtol=1e-6)
 
 
-def test_any_image_size_is_resized_and_bf16_stays_close(tiny_checkpoint):
-    policy = WAMPolicy.from_checkpoint(tiny_checkpoint)
+def test_any_image_size_is_resized_and_bf16_stays_close(tiny_layout_checkpoint):
+    policy = WAMPolicy.from_checkpoint(tiny_layout_checkpoint)
     small, large = requests(2, size=64, seed=3), requests(2, size=224, seed=3)
     assert policy.image_size == 64
     out_large = np.stack(policy.act(large))
     assert out_large.shape == (2, 16, 7) and np.isfinite(out_large).all()
-    fast = WAMPolicy.from_checkpoint(tiny_checkpoint, options=InferenceOptions(dtype="bfloat16"))
-    full, half = np.stack(WAMPolicy.from_checkpoint(tiny_checkpoint).act(small)), np.stack(fast.act(small))
+    fast = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, options=InferenceOptions(dtype="bfloat16"))
+    full, half = np.stack(WAMPolicy.from_checkpoint(tiny_layout_checkpoint).act(small)), np.stack(fast.act(small))
     span = policy.normalizer.actions_high.numpy() - policy.normalizer.actions_low.numpy()
     assert np.abs(full - half).max() <= 0.05 * span.max()
 
 
-def test_blind_policy_skips_the_encoder(tiny_checkpoint):
-    policy = WAMPolicy.from_checkpoint(tiny_checkpoint)
+def test_blind_policy_skips_the_encoder(tiny_layout_checkpoint):
+    policy = WAMPolicy.from_checkpoint(tiny_layout_checkpoint)
     policy_blind = WAMPolicy(policy.core.model, policy.encoder, policy.text_encoder, policy.normalizer, policy.views,
                              euler_steps=4, blind=True)
     assert policy_blind.core.encoder is None
@@ -71,8 +71,8 @@ def test_blind_policy_skips_the_encoder(tiny_checkpoint):
     np.testing.assert_array_equal(first, second)  # the frames do not matter
 
 
-def test_a_stage_mismatch_is_one_clear_error(tmp_path, tiny_checkpoint):
-    ckpt = torch.load(tiny_checkpoint, map_location="cpu", weights_only=False)
+def test_a_stage_mismatch_is_one_clear_error(tmp_path, tiny_layout_checkpoint):
+    ckpt = torch.load(tiny_layout_checkpoint, map_location="cpu", weights_only=False)
     ckpt["vjepa_wam"]["stage"] = "predictor_pretraining"
     torch.save(ckpt, tmp_path / "pre.ckpt")
     with pytest.raises(ValueError, match="needs a world_action checkpoint"):

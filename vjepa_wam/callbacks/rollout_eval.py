@@ -86,6 +86,9 @@ class RolloutEvaluation(L.Callback):
             (``vjepa_wam.policy.TemporalEnsemble``; needs ``env_kwargs.exec_steps``); None: the newest chunk only.
         noise_seed: seed of the policy's per-episode flow noise (``vjepa_wam.policy.EpisodeNoise``): the same
             checkpoint gives the same rollouts; another seed re-rolls them.  None: torch's global generator.
+        policy_url: evaluate the policy served at ``ws://HOST:PORT`` (``vjepa-wam serve``) instead of the module's;
+            the noise travels with each request, so the rollouts equal the in-process ones.
+        policy_api_key: the served policy's API key (default: ``$VJEPA_WAM_API_KEY``).
     """
 
     def __init__(
@@ -103,6 +106,8 @@ class RolloutEvaluation(L.Callback):
         suite_kwargs: dict[str, Any] | None = None,
         temporal_ensemble: float | None = None,
         noise_seed: int | None = 0,
+        policy_url: str | None = None,
+        policy_api_key: str | None = None,
     ) -> None:
         for name, value in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
             if value is not None and value < 1:
@@ -115,6 +120,9 @@ class RolloutEvaluation(L.Callback):
         if temporal_ensemble is not None and "exec_steps" not in self.env_kwargs:
             raise ValueError("RolloutEvaluation.temporal_ensemble needs env_kwargs.exec_steps (actions per request)")
         self.temporal_ensemble, self.noise_seed = temporal_ensemble, noise_seed
+        if policy_url is not None and not policy_url.startswith(("ws://", "wss://")):
+            raise ValueError(f"RolloutEvaluation.policy_url={policy_url!r} must start with ws:// or wss://")
+        self.policy_url, self.policy_api_key = policy_url, policy_api_key
         self.last_summary: EvalSummary | None = None
         self._last_step = -1
 
@@ -159,13 +167,18 @@ class RolloutEvaluation(L.Callback):
         episodes = list_episodes(self.suite, self.tasks, self.episodes_per_task, **self.suite_kwargs)
         was_training = pl_module.training
         pl_module.eval()
+        served = None
+        if self.policy_url is not None:
+            from vjepa_wam.serve.client import RemotePolicy
+
+            served = RemotePolicy(self.policy_url, self.policy_api_key, self.noise_seed)
         try:
             with torch.no_grad():
                 summary = run_evaluation(
                     self.suite,
                     self.env_kwargs,
                     episodes,
-                    self.policy(pl_module),
+                    self.policy(pl_module, served),
                     num_workers=self.num_workers,
                     out_jsonl=out_dir / "episodes.jsonl",
                     timeout_s=self.timeout_s,
@@ -174,6 +187,8 @@ class RolloutEvaluation(L.Callback):
                 )
         finally:
             pl_module.train(was_training)
+            if served is not None:
+                served.close()
         results = {
             "suite": self.suite,
             "global_step": trainer.global_step,
@@ -185,9 +200,10 @@ class RolloutEvaluation(L.Callback):
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
         return summary
 
-    def policy(self, pl_module: L.LightningModule):
-        """The module's rollout policy, temporally ensembled when ``temporal_ensemble`` is set."""
-        policy = pl_module.rollout_policy(noise_seed=self.noise_seed)
+    def policy(self, pl_module: L.LightningModule, served=None):
+        """The module's rollout policy (or ``served``, a served one), temporally ensembled when ``temporal_ensemble``
+        is set."""
+        policy = served or pl_module.rollout_policy(noise_seed=self.noise_seed)
         if self.temporal_ensemble is None:
             return policy
         from vjepa_wam.policy import TemporalEnsemble

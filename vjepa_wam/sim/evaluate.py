@@ -14,6 +14,7 @@ CLI::
 
     python -m vjepa_wam.sim.evaluate run --suite libero_spatial --policy my.module:factory \
         --policy-kwargs '{"ckpt": "last.ckpt"}' --num-workers 4 --out results/libero_spatial.jsonl
+    python -m vjepa_wam.sim.evaluate run --suite demo --policy ws://127.0.0.1:8000 --out results/remote.jsonl
     python -m vjepa_wam.sim.evaluate merge results/shard-*.jsonl --out results/tables.json
 """
 
@@ -373,10 +374,15 @@ def run_evaluation(
 
 # -- CLI ----------------------------------------------------------------------------------------------------
 def load_policy(spec: str, kwargs: Mapping[str, Any]) -> Policy:
-    """``module:factory`` -> factory(**kwargs)."""
+    """``module:factory`` -> factory(**kwargs); ``ws://HOST:PORT`` -> a served policy (``RemotePolicy(url, **kwargs)``:
+    ``api_key``, ``noise_seed``)."""
+    if spec.startswith(("ws://", "wss://")):
+        from vjepa_wam.serve.client import RemotePolicy
+
+        return RemotePolicy(spec, **kwargs)
     module_name, _, attr = spec.partition(":")
     if not module_name or not attr:
-        raise ValueError(f"--policy {spec!r} must look like 'package.module:factory'")
+        raise ValueError(f"--policy {spec!r} must look like 'package.module:factory' or 'ws://HOST:PORT'")
     factory = getattr(importlib.import_module(module_name), attr, None)
     if not callable(factory):
         raise TypeError(f"--policy {spec!r}: {attr!r} is not a callable in {module_name}")
@@ -396,8 +402,10 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="evaluate a policy in simulation")
     run.add_argument("--suite", required=True, help="registered suite: libero, libero_spatial, ..., libero_plus, "
                                                     "robocasa_gr1, demo (or module:Class)")
-    run.add_argument("--policy", required=True, help="module:factory returning a Policy")
+    run.add_argument("--policy", required=True, help="module:factory returning a Policy, or ws://HOST:PORT (a server)")
     run.add_argument("--policy-kwargs", type=_json_arg, default={}, help="JSON object passed to the factory")
+    run.add_argument("--temporal-ensemble", type=float, default=None, metavar="DECAY",
+                     help="ACT-style ensembling of overlapping chunks (needs --env-kwargs exec_steps)")
     run.add_argument("--env-kwargs", type=_json_arg, default={}, help="JSON object passed to the env constructor")
     run.add_argument("--suite-kwargs", type=_json_arg, default={}, help="JSON object of episode-listing options")
     run.add_argument("--tasks", nargs="*", default=None, help="task indices or names (default: all)")
@@ -423,6 +431,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         episodes = shard_episodes(list_episodes(args.suite, args.tasks, args.episodes_per_task, **args.suite_kwargs),
                                   index, count)
         policy = load_policy(args.policy, args.policy_kwargs)
+        if args.temporal_ensemble is not None:
+            from vjepa_wam.policy import TemporalEnsemble
+
+            if "exec_steps" not in args.env_kwargs:
+                raise ValueError("--temporal-ensemble needs --env-kwargs '{\"exec_steps\": N}' (actions per request)")
+            policy = TemporalEnsemble(policy, args.env_kwargs["exec_steps"], args.temporal_ensemble)
         summary = run_evaluation(args.suite, args.env_kwargs, episodes, policy, args.num_workers, args.out,
                                  args.timeout, args.python, args.video_episodes)
         tables = summary.tables

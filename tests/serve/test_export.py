@@ -1,0 +1,66 @@
+"""``vjepa-wam export``: safetensors + config.json + model card that ``WAMPolicy.from_pretrained`` loads strictly."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tests.serve.test_policy import requests
+from vjepa_wam.cli import run_cli
+from vjepa_wam.policy import WAMPolicy
+from vjepa_wam.serve.export import export, read_export
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_export_is_a_hub_folder_that_loads_strictly(tiny_layout_checkpoint, tmp_path):
+    evaluation = {"success_rate": 0.875, "episodes": 24, "per_instruction": {"open the drawer": 0.75}, "date": "x"}
+    (tmp_path / "eval.json").write_text(json.dumps(evaluation))
+    out = tmp_path / "exported"
+    run_cli(["export", "--ckpt_path", str(tiny_layout_checkpoint), "--out", str(out), "--config",
+             str(REPO / "configs/tiny/joint.yaml"), "--eval-json", str(tmp_path / "eval.json")])
+    assert sorted(p.name for p in out.iterdir()) == ["README.md", "config.json", "model.safetensors"]
+    raw = (out / "model.safetensors").read_bytes()  # safetensors: a little-endian header length, a JSON header
+    header = json.loads(raw[8 : 8 + struct.unpack("<Q", raw[:8])[0]])
+    assert header["__metadata__"] == {"format": "pt"} and "expert.pos_embed" in header
+    config = json.loads((out / "config.json").read_text())
+    assert config["format"] == "vjepa_wam.policy/1" and config["views"] == ["agentview", "wrist"]
+    assert (config["encoder"], config["chunk"], config["state_dim"], config["action_dim"]) == ("vjepa2_1_tiny", 16, 8, 7)
+    assert len(config["normalizer"]["actions_low"]) == 7 and config["training"]["global_step"] == 7
+    card = (out / "README.md").read_text()
+    assert card.startswith("---\nlibrary_name: vjepa_wam\n") and "**0.875** over 24" in card
+    assert "| open the drawer | 0.750 |" in card and "TinySyntheticDataModule" in card
+    batch = requests(2)
+    np.testing.assert_allclose(np.stack(WAMPolicy.from_pretrained(out).act(batch)),
+                               np.stack(WAMPolicy.from_checkpoint(tiny_layout_checkpoint).act(batch)), atol=0, rtol=0)
+
+
+def test_strict_loading_refuses_what_does_not_fit(tiny_layout_checkpoint, tmp_path):
+    out = export(tiny_layout_checkpoint, tmp_path / "exported")
+    config = json.loads((out / "config.json").read_text())
+    (out / "config.json").write_text(json.dumps({**config, "extra_field": 1}))
+    with pytest.raises(ValueError, match=r"unknown fields \['extra_field'\]"):
+        read_export(out)
+    (out / "config.json").write_text(json.dumps({**config, "chunk": 8}))
+    with pytest.raises(RuntimeError, match="size mismatch"):
+        WAMPolicy.from_pretrained(out)
+    with pytest.raises(FileNotFoundError, match="vjepa-wam export"):
+        read_export(tmp_path)
+
+
+def test_a_failed_export_leaves_the_folder_as_it_was(tiny_layout_checkpoint, tmp_path):
+    good = export(tiny_layout_checkpoint, tmp_path / "exported")
+    before = {p.name: p.read_bytes() for p in good.iterdir()}
+    ckpt = torch.load(tiny_layout_checkpoint, map_location="cpu", weights_only=False)
+    del ckpt["state_dict"]["model.expert.pos_embed"]
+    torch.save(ckpt, tmp_path / "broken.ckpt")
+    with pytest.raises(RuntimeError, match="expert.pos_embed"):
+        export(tmp_path / "broken.ckpt", good)
+    with pytest.raises(FileNotFoundError, match="missing.json"):
+        export(tiny_layout_checkpoint, good, eval_json=tmp_path / "missing.json")
+    assert {p.name: p.read_bytes() for p in good.iterdir()} == before
