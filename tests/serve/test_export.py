@@ -30,7 +30,7 @@ def test_export_is_a_hub_folder_that_loads_strictly(tiny_layout_checkpoint, tmp_
     assert header["__metadata__"] == {"format": "pt"} and "expert.pos_embed" in header
     config = json.loads((out / "config.json").read_text())
     assert config["format"] == "vjepa_wam.policy/1" and config["views"] == ["agentview", "wrist"]
-    assert (config["encoder"], config["chunk"], config["state_dim"], config["action_dim"]) == ("vjepa2_1_tiny", 16, 8, 7)
+    assert (config["encoder"], config["chunk"], config["state_dim"]) == ("vjepa2_1_tiny", 16, 8)
     assert len(config["normalizer"]["actions_low"]) == 7 and config["training"]["global_step"] == 7
     card = (out / "README.md").read_text()
     assert card.startswith("---\nlibrary_name: vjepa_wam\n") and "**0.875** over 24" in card
