@@ -48,7 +48,7 @@ class RemotePolicy:
 
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         try:
-            conn = connect(self.url, compression=None, max_size=None, additional_headers=headers,
+            conn = connect(self.url, compression=None, max_size=None, additional_headers=headers, legacy=True,
                            open_timeout=self.timeout_s)
         except OSError as err:
             raise ConnectionError(f"no policy server at {self.url} ({err})") from err
