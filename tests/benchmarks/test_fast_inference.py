@@ -17,7 +17,7 @@ from vjepa_wam.models.inference import (
     encode_context_pixels,
     reference_decision,
 )
-from vjepa_wam.models.rope import grid_coords
+from vjepa_wam.nn.rope import grid_coords
 
 SWITCHES = ("cached_interface", "cache_prompt", "precompute_time", "skip_future_head")
 

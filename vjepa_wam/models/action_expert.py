@@ -20,8 +20,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from vjepa_wam.models.cache import KV, ActionContext, ConditionKV, JointKV, TimeConditioning
-from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights, merge_heads, split_heads
+from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights
 from vjepa_wam.models.predictor import Interface
+from vjepa_wam.nn.attention import merge_heads, split_heads
 
 
 @dataclass

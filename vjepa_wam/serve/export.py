@@ -14,29 +14,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from vjepa_wam.io import atomic_path, write_json_atomic, write_text_atomic
 from vjepa_wam.serve.config import PolicyConfig, check_run_config, read_checkpoint, read_config
 
 WEIGHTS, CONFIG, CARD = "model.safetensors", "config.json", "README.md"
-
-
-def _write_atomic(path: Path, write) -> None:
-    """``write(tmp_path)`` then rename over ``path``: a reader never sees a half-written file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def model_card(config: PolicyConfig, parameters: int, run: dict | None, evaluation: dict | None) -> str:
@@ -99,10 +86,10 @@ def export(ckpt_path: str | Path, out: str | Path, eval_json: str | Path | None 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().clone() for k, v in state.items()}
-    _write_atomic(out / WEIGHTS, lambda p: save_file(tensors, str(p), metadata={"format": "pt"}))
-    _write_atomic(out / CONFIG, lambda p: p.write_text(json.dumps(config.to_dict(), indent=2) + "\n"))
-    card = model_card(config, sum(t.numel() for t in tensors.values()), run_config, evaluation)
-    _write_atomic(out / CARD, lambda p: p.write_text(card))
+    with atomic_path(out / WEIGHTS) as tmp:
+        save_file(tensors, str(tmp), metadata={"format": "pt"})
+    write_json_atomic(out / CONFIG, config.to_dict(), indent=2, sort_keys=False)
+    write_text_atomic(out / CARD, model_card(config, sum(t.numel() for t in tensors.values()), run_config, evaluation))
     return out
 
 
