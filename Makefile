@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
+.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render bench-serve serve-demo clean
 
 venv: $(STAMP)
 
@@ -66,6 +66,16 @@ bench-rollout: $(STAMP)
 
 bench-render: $(STAMP)
 	$(PY) benchmarks/render.py
+
+# The make demo checkpoint served (vjepa-wam serve, openpi's websocket protocol) and measured against in-process.
+DEMO_CKPT ?= results/demo/runs/demo/version_0/checkpoints/last.ckpt
+HOST      ?= 127.0.0.1
+PORT      ?= 8000
+bench-serve: $(STAMP)
+	$(PY) benchmarks/serve.py --ckpt_path $(DEMO_CKPT)
+
+serve-demo: $(STAMP)
+	$(VENV)/bin/vjepa-wam serve --config configs/demo.yaml --ckpt_path $(DEMO_CKPT) --host $(HOST) --port $(PORT)
 
 clean:
 	rm -rf runs results .pytest_cache

@@ -2,7 +2,9 @@
 # GPU check on a bare machine: install the project from its own files, run the deployment-latency protocol
 # (reference config: three 256 px views, V-JEPA 2.1 ViT-L, predictor 24x1024, expert 24x512, bf16; 3
 # processes x (10 warm-up + up to 100 timed calls) per variant) and a short training-throughput run (LIBERO
-# reference config, bf16 autocast), writing JSON to OUT_DIR.  Designed to finish in under 6 minutes.
+# reference config, bf16 autocast) and the served latency of the reference config (vjepa-wam serve, openpi's
+# websocket protocol, against the same policy in-process; needs websockets and msgpack), writing JSON to OUT_DIR.
+# Designed to finish in under 7 minutes.
 #
 #   benchmarks/gpu_check.sh OUT_DIR                # on the GPU machine
 #   benchmarks/gpu_check.sh OUT_DIR --cpu-smoke    # the same script end to end on a CPU (tiny configs)
@@ -12,7 +14,8 @@
 # externally managed interpreter), the repository is put on PYTHONPATH instead (the benchmarks need torch
 # only; psutil is optional).  Set PYTHON to pick the interpreter.  Exit status: 0 if every step wrote its
 # JSON, 1 if a step failed (the others still run), 2 on usage errors, 3 without torch, 4 without CUDA.
-# Outputs: OUT_DIR/latency_<gpu>.json, OUT_DIR/train_<gpu>.json, OUT_DIR/environment.txt, OUT_DIR/gpu_check.log.
+# Outputs: OUT_DIR/latency_<gpu>.json, OUT_DIR/train_<gpu>.json, OUT_DIR/serve_<gpu>_reference.json,
+# OUT_DIR/environment.txt, OUT_DIR/gpu_check.log.
 set -uo pipefail
 
 usage() { echo "usage: $0 OUT_DIR [--cpu-smoke]" >&2; exit 2; }
@@ -68,11 +71,13 @@ log "$(head -1 "$OUT/environment.txt")"
 if [[ $SMOKE -eq 1 ]]; then  # same code paths, CPU-sized configs; CUDA-only variants are recorded as skipped
   LATENCY=(--device cpu --processes 3 --warmup 1 --calls 3 --threads 1 --process-timeout-s 240)
   TRAIN=(--device cpu --warmup 1 --steps 2 --threads 1 --amp on --variants cached,cached_ckpt,online)
-  LAT_LIMIT=900; TRAIN_LIMIT=300
+  SERVE=(--policy cpu --device cpu --calls 3 --warmup 1 --seconds 1 --rounds 1 --threads 1)
+  LAT_LIMIT=900; TRAIN_LIMIT=300; SERVE_LIMIT=300
 else  # expected ~3 min of latency (3 processes) + ~1.5 min of training; capped at 4.25 + 1.3 min
   LATENCY=(--device cuda --processes 3 --warmup 10 --calls 100 --budget-s 2.5 --process-timeout-s 110 --total-timeout-s 225)
   TRAIN=(--device cuda --warmup 3 --steps 10 --budget-s 2.5 --variants cached,cached_ckpt,online,cached_compile)
-  LAT_LIMIT=255; TRAIN_LIMIT=80
+  SERVE=(--policy reference --device cuda --dtype bfloat16 --calls 50 --warmup 10 --seconds 4 --rounds 1 --threads 4)
+  LAT_LIMIT=255; TRAIN_LIMIT=80; SERVE_LIMIT=100
 fi
 
 STATUS=0
@@ -80,6 +85,12 @@ log "latency protocol: benchmarks/latency.py ${LATENCY[*]}"
 timeout "$LAT_LIMIT" "$PY" benchmarks/latency.py "${LATENCY[@]}" --out "$OUT" >>"$LOG" 2>&1 || { STATUS=1; log "latency step FAILED (see $LOG)"; }
 log "training throughput: benchmarks/train.py ${TRAIN[*]}"
 timeout "$TRAIN_LIMIT" "$PY" benchmarks/train.py "${TRAIN[@]}" --out "$OUT" >>"$LOG" 2>&1 || { STATUS=1; log "training step FAILED (see $LOG)"; }
+log "served latency: benchmarks/serve.py ${SERVE[*]}"
+if "$PY" -c "import websockets, msgpack" 2>>"$LOG"; then
+  timeout "$SERVE_LIMIT" "$PY" benchmarks/serve.py "${SERVE[@]}" --out "$OUT" >>"$LOG" 2>&1 || { STATUS=1; log "serve step FAILED (see $LOG)"; }
+else
+  STATUS=1; log "serve step SKIPPED: websockets / msgpack missing (copy their wheels here: websockets==17.4 msgpack==1.2.4)"
+fi
 
 "$PY" - "$OUT" <<'EOF' 2>>"$LOG" | tee -a "$LOG"
 import json, sys
@@ -87,6 +98,11 @@ from pathlib import Path
 for path in sorted(Path(sys.argv[1]).glob("*.json")):
     data = json.loads(path.read_text())
     print(f"== {path.name} ({data.get('machine', {}).get('gpu', 'cpu')})")
+    rt = data.get("round_trip")
+    if rt:
+        print(f"  in-process p50 {rt['in_process']['p50_ms']:9.3f} ms  served p50 {rt['served']['p50_ms']:9.3f} ms"
+              f"  p95 {rt['served']['p95_ms']:9.3f} ms  overhead {rt['overhead_fraction_of_in_process_p50']:.3f}"
+              f"  4 clients / 1: {data['throughput']['speedup_4_clients_vs_1']}")
     for name, v in data.get("variants", {}).items():
         if "p50_ms" in v:
             print(f"  {name:30s} p50 {v['p50_ms']:9.3f} ms  p95 {v['p95_ms']:9.3f} ms  alloc {v.get('allocated_gib', '-')} GiB"

@@ -12,9 +12,9 @@ One server process (``python -m vjepa_wam serve``), this process as its clients:
     python benchmarks/serve.py --policy reference --device cuda --dtype bfloat16    # benchmarks/gpu_check.sh
 
 ``--policy reference`` serves a random-init export of the three-view 256 px reference configuration of
-``benchmarks/latency.py`` (V-JEPA 2.1 ViT-L, predictor 24 x 1024, expert 24 x 512, chunk 32 x 14; the tiny text
+``benchmarks/setup.py`` (V-JEPA 2.1 ViT-L, predictor 24 x 1024, expert 24 x 512, chunk 32 x 14; the tiny text
 encoder: the prompt's embedding is cached, outside the per-decision cost).
-Writes benchmarks/results/serve_<device>.json (``_reference`` appended for the reference configuration).
+Writes benchmarks/results/serve_<device>.json (``_reference`` / ``_cpu`` appended for those configurations).
 """
 
 from __future__ import annotations
@@ -43,17 +43,17 @@ from vjepa_wam.sim.base import PolicyRequest  # noqa: E402
 PROMPT = "reach the red cube"
 
 
-def reference_export(out: Path) -> Path:
-    """A random-init export of the reference configuration (benchmarks/latency.py REFERENCE)."""
+def synthetic_export(out: Path, name: str) -> Path:
+    """A random-init export of a latency configuration of ``benchmarks/setup.py`` (``reference`` or ``cpu``)."""
     from safetensors.torch import save_file
 
-    from benchmarks.latency import REFERENCE
+    from benchmarks.setup import CPU, REFERENCE
     from vjepa_wam.encoders import encoder_entry
     from vjepa_wam.models import ActionExpertConfig, PredictorConfig
     from vjepa_wam.serve.config import PolicyConfig
     from vjepa_wam.serve.export import CONFIG, WEIGHTS
 
-    r = REFERENCE
+    r = {"reference": REFERENCE, "cpu": CPU}[name]
     contract = encoder_entry(r.encoder).contract
     image_size = None if r.resolution == contract.resolution else r.resolution
     if image_size is not None:
@@ -172,7 +172,8 @@ def throughput(port: int, clients: int, message: dict, seconds: float) -> dict:
 
 def main(argv: list[str] | None = None) -> Path:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--policy", choices=["checkpoint", "reference"], default="checkpoint")
+    ap.add_argument("--policy", choices=["checkpoint", "reference", "cpu"], default="checkpoint",
+                    help="the --ckpt_path checkpoint, or a random-init export of a benchmarks/setup.py configuration")
     ap.add_argument("--ckpt_path", default="results/demo/runs/demo/version_0/checkpoints/last.ckpt",
                     help="the served checkpoint (default: the make demo one)")
     ap.add_argument("--device", default="cpu")
@@ -190,8 +191,8 @@ def main(argv: list[str] | None = None) -> Path:
 
     options = InferenceOptions(dtype=args.dtype)
     with tempfile.TemporaryDirectory() as tmp:
-        if args.policy == "reference":
-            folder = reference_export(Path(tmp) / "reference")
+        if args.policy != "checkpoint":
+            folder = synthetic_export(Path(tmp) / args.policy, args.policy)
             source, policy = ["--model", str(folder)], WAMPolicy.from_pretrained(folder, args.device, None, options)
         else:
             if not Path(args.ckpt_path).is_file():
@@ -217,7 +218,7 @@ def main(argv: list[str] | None = None) -> Path:
     rate = {n: statistics.median(r["decisions_per_s"] for r in runs) for n, runs in levels.items()}
     payload = {
         "command": "python benchmarks/serve.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-        "policy": args.policy if args.policy == "reference" else args.ckpt_path, "device": args.device,
+        "policy": args.policy if args.policy != "checkpoint" else args.ckpt_path, "device": args.device,
         "dtype": args.dtype, "threads": args.threads, "views": policy.views, "image_size": policy.image_size,
         "euler_steps": policy.core.options.steps, "machine": machine(), "load_average_at_start": load,
         "round_trip": {**rt, "target_overhead_fraction": 0.10,
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> Path:
         "wall_s": round(time.perf_counter() - started, 1),
     }  # fmt: skip
     slug = "cpu" if args.device == "cpu" else re.sub(r"[^a-z0-9]+", "_", torch.cuda.get_device_name(0).lower())
-    path = write_json(f"serve_{slug}{'' if args.policy == 'checkpoint' else '_reference'}.json", payload, args.out)
+    path = write_json(f"serve_{slug}{'' if args.policy == 'checkpoint' else '_' + args.policy}.json", payload, args.out)
     print(json.dumps({"round_trip": payload["round_trip"], "throughput_speedup_4_vs_1":
                       payload["throughput"]["speedup_4_clients_vs_1"]}, indent=1))
     print(f"-> {path}")
