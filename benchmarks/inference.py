@@ -1,8 +1,10 @@
-"""Median latency of ``predict_actions`` with the cached interface vs the naive sampler (CPU-sized config), the
-two called in turn (interleaved) in one run.
+"""Median latency of a decision with the cached interface vs the naive sampler (CPU-sized config), the two called in
+turn (interleaved) in one run, through the inference core (``InferenceOptions.cached_interface``; its other
+switches at their defaults).
 
 The naive sampler reruns the predictor at every Euler step; the cached one runs it once per decision, so the
-speed-up approaches ``euler_steps`` when the predictor dominates.  Writes benchmarks/results/inference_cpu.json.
+speed-up approaches ``euler_steps`` when the predictor dominates.  ``max_abs_diff`` compares both with the model's
+own ``predict_actions``.  Writes benchmarks/results/inference_cpu.json.
 
     python benchmarks/inference.py [--repeats 20]
 """
@@ -20,6 +22,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
 from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry, WorldActionModel  # noqa: E402
+from vjepa_wam.models.inference import FastPolicyCore, InferenceOptions  # noqa: E402
 
 # CPU-sized: predictor 4 x 256 over 2 views x 16x16 grid (256 px, patch 16) x (1 + 4) tubelets, expert 4 x 128,
 # chunk 16: the reference token geometry of DROID / real-world at reduced widths.
@@ -68,23 +71,29 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--euler-steps", type=int, default=10)
+    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     ap.add_argument("--out", default=None, help="results directory (default benchmarks/results)")
     args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     model, inputs = build()
     noise = torch.randn(CONFIG["batch"], CONFIG["chunk"], CONFIG["action_dim"])
     steps = args.euler_steps
-    medians = interleaved_ms({
-        "cached": lambda: model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=True),
-        "naive": lambda: model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=False),
-    }, args.repeats)  # fmt: skip
+    cores = {name: FastPolicyCore(model, None, InferenceOptions(steps=steps, cached_interface=name == "cached"))
+             for name in ("cached", "naive")}
+    for core in cores.values():
+        core.set_prompt(inputs[1], inputs[2])
+    context, state = inputs[0], inputs[3]
+    medians = interleaved_ms({name: (lambda c=core: c(context, state, noise)) for name, core in cores.items()},
+                             args.repeats)
     cached, naive = medians["cached"], medians["naive"]
-    a = model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=True)
-    b = model.predict_actions(*inputs, steps=steps, noise_BKA=noise, cached=False)
+    reference = model.predict_actions(*inputs, steps=steps, noise_BKA=noise)
+    diff = max(float((core(context, state, noise) - reference).abs().max()) for core in cores.values())
     payload = {
         "config": CONFIG, "euler_steps": steps, "cached_ms": round(cached, 3), "naive_ms": round(naive, 3),
-        "speedup": round(naive / cached, 3), "max_abs_diff": float((a - b).abs().max()), "repeats": args.repeats,
-        "machine": machine(),
+        "speedup": round(naive / cached, 3), "max_abs_diff": diff, "repeats": args.repeats,
+        "threads": torch.get_num_threads(), "machine": machine(),
     }
     path = write_json("inference_cpu.json", payload, args.out)
     print(f"cached {cached:.1f} ms, naive {naive:.1f} ms, speedup {naive / cached:.2f}x ({steps} steps) -> {path}")
