@@ -20,7 +20,6 @@ import logging
 import os
 import time
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,7 +58,11 @@ class _Pending:
 
 
 class Batcher:
-    """Collects observations from every connection into batched decisions, run in one worker thread.
+    """Collects observations from every connection into batched decisions.
+
+    A decision runs in the event loop's own thread, as openpi's server runs its policy: the observations that
+    arrive meanwhile wait in their sockets and form the next batch, and no thread hand-off (an OS wake-up on each
+    side) is added to a round trip.
 
     Args:
         policy: the served policy.
@@ -71,7 +74,6 @@ class Batcher:
         self.policy, self.max_batch, self.window_s = policy, max_batch, window_s
         self.queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self.clients = 0  # open connections that have sent an observation
-        self.executor = ThreadPoolExecutor(1, thread_name_prefix="policy")
         self.batches: list[int] = []  # sizes, for the benchmarks and tests
 
     async def submit(self, obs: Observation) -> dict[str, Any]:
@@ -98,7 +100,7 @@ class Batcher:
             self.batches.append(len(batch))
             started = time.monotonic()
             try:
-                chunks = await loop.run_in_executor(self.executor, self.infer, [p.obs for p in batch])
+                chunks = self.infer([p.obs for p in batch])
             except Exception as err:  # noqa: BLE001 -- every waiting connection gets the error, the server lives on
                 for p in batch:
                     if not p.future.done():
