@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vjepa_wam.encoders import build_encoder
-from vjepa_wam.models.flow import euler_sample
+from vjepa_wam.models.flow import euler_sample, flow_time
 from vjepa_wam.models.inference import (
     FastPolicyCore,
     HostToDeviceProbe,
@@ -85,6 +85,13 @@ def test_public_velocity_integrates_to_the_decision_and_is_differentiable(wam, i
     assert grad.shape == x.shape and grad.abs().sum() > 0
     assert not any(p.grad is not None for p in core.parameters())
     torch.testing.assert_close(core.velocity(inputs["noise"], 3, ctx), v.detach(), atol=1e-6, rtol=1e-6)
+    tau = flow_time(3, core.options.steps, 2)  # the same velocity at any flow time, from the core and the model
+    model_velocity = wam.velocity_fn(inputs["context"], inputs["text"], inputs["mask"], inputs["state"])
+    torch.testing.assert_close(core.velocity_fn(ctx)(inputs["noise"], tau), v.detach(), atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(model_velocity(inputs["noise"], tau), v.detach(), atol=1e-5, rtol=1e-5)
+    x = inputs["noise"].clone().requires_grad_(True)
+    (model_grad,) = torch.autograd.grad(model_velocity(x, tau).square().sum(), x)
+    torch.testing.assert_close(model_grad, grad, atol=1e-5, rtol=1e-5)
 
 
 def test_a_batch_of_cached_prompts_equals_each_prompt_alone(wam, inputs):

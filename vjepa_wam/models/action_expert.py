@@ -146,14 +146,6 @@ class ActionExpert(nn.Module):
         final = self.final_modulation(F.silu(time))[:, None]
         return TimeConditioning([b.time_modulation(time) for b in self.blocks], final)
 
-    def time_schedule(self, steps: int, device: torch.device | str | None = None) -> list[TimeConditioning]:
-        """The modulations of the Euler schedule tau_i = i / steps, i < steps (each broadcasts over the batch)."""
-        device = self.pos_embed.device if device is None else device
-        dt = 1.0 / steps
-        tau_G = torch.tensor([i * dt for i in range(steps)], dtype=torch.float32, device=device)
-        both = self.time_conditioning(tau_G)
-        return [TimeConditioning([m[i : i + 1] for m in both.blocks], both.final[i : i + 1]) for i in range(steps)]
-
     def velocity(
         self,
         noisy_BKA: torch.Tensor,

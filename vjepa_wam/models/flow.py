@@ -42,10 +42,16 @@ def masked_mse(pred_BKA: torch.Tensor, target_BKA: torch.Tensor, mask_BKA: torch
     return (err * m).sum() / m.sum().clamp(min=1.0)
 
 
+def flow_time(step: int, steps: int, batch: int, device: torch.device | str | None = None) -> torch.Tensor:
+    """tau_B (B,) of Euler step ``step``: ``step / steps`` (step * dt with dt = 1 / steps, in fp32)."""
+    return torch.full((batch,), step * (1.0 / steps), device=device, dtype=torch.float32)
+
+
 def euler_sample(
     velocity: Callable[[torch.Tensor, int], torch.Tensor], noise_BKA: torch.Tensor, steps: int = 10
 ) -> torch.Tensor:
-    """Integrate ``velocity(a_tau, i)`` (at tau_i = i / steps) from tau = 0 (noise) to 1 with ``steps`` Euler steps."""
+    """Integrate ``velocity(a_tau, i)`` (at tau_i = ``flow_time(i, steps)``) from tau = 0 (noise) to 1 with ``steps``
+    Euler steps; the step index lets a sampler read what it precomputed for the fixed schedule."""
     x, dt = noise_BKA, 1.0 / steps
     for i in range(steps):
         x = x + dt * velocity(x, i)

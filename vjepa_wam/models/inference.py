@@ -44,7 +44,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 
 from vjepa_wam.encoders.base import FrozenEncoder
 from vjepa_wam.models.cache import ActionContext, PromptKV, TimeConditioning
-from vjepa_wam.models.flow import euler_sample
+from vjepa_wam.models.flow import euler_sample, flow_time
 from vjepa_wam.models.wam import WorldActionModel
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
@@ -286,15 +286,14 @@ class FastPolicyCore(nn.Module):
 
     # -- the two public pieces of a decision -------------------------------------------------------------
     def _tau_schedule(self) -> torch.Tensor:
-        dt = 1.0 / self.options.steps
+        dt = 1.0 / self.options.steps  # the values of flow_time, in one tensor
         return torch.tensor([i * dt for i in range(self.options.steps)], dtype=torch.float32, device=self.device)
 
     def time(self, step: int) -> TimeConditioning:
         """The expert's modulations at Euler step ``step`` (tau = step / steps)."""
         if self.options.precompute_time:
             return TimeConditioning(self.block_mods_JG1X[:, step : step + 1], self.final_mods_G1X[step : step + 1])
-        tau = torch.full((1,), step * (1.0 / self.options.steps), device=self.device)
-        return self.model.expert.time_conditioning(tau)
+        return self.model.expert.time_conditioning(flow_time(step, self.options.steps, 1, self.device))
 
     @torch.no_grad()
     def context(self, inputs: torch.Tensor, state_BS: torch.Tensor, prompt: Prompt | None = None) -> ActionContext:
@@ -307,6 +306,12 @@ class FastPolicyCore(nn.Module):
         """Act: the expert's velocity (B, K, A), fp32, at Euler step ``step`` over a cached context
         (``ActionExpert.velocity``: the function ``predict_actions`` integrates; differentiable in ``x_BKA``)."""
         return self.model.expert.velocity(x_BKA.to(self.options.torch_dtype), self.time(step), ctx).float()
+
+    def velocity_fn(self, ctx: ActionContext) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """``v(a_tau_BKA, tau_B)`` over a cached context at any flow times (a guided sampler's own schedule): the
+        same expert velocity as :meth:`velocity`, its modulations computed from ``tau_B``."""
+        expert, dtype = self.model.expert, self.options.torch_dtype
+        return lambda x, tau_B: expert.velocity(x.to(dtype), expert.time_conditioning(tau_B), ctx).float()
 
     def _current(self, prompt: Prompt | None, batch: int) -> Prompt:
         prompt = prompt or self._prompt

@@ -10,6 +10,7 @@ Shape letters as in ``vjepa_wam/constants.py``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -18,7 +19,7 @@ from torch import nn
 from vjepa_wam import constants as K
 from vjepa_wam.models.action_expert import ActionExpert, ActionExpertConfig
 from vjepa_wam.models.cache import ActionContext, JointKV, PromptKV
-from vjepa_wam.models.flow import euler_sample, interpolate, masked_mse, sample_tau
+from vjepa_wam.models.flow import euler_sample, flow_time, interpolate, masked_mse, sample_tau
 from vjepa_wam.models.predictor import FuturePredictor, PredictorConfig, TokenGeometry
 
 
@@ -105,6 +106,30 @@ class WorldActionModel(nn.Module):
         joint = [JointKV(k, v, chunk) for k, v in pred.interface]
         return ActionContext(joint, self.expert.condition_kv(prompt.expert, state_BS), pred.future_BND)
 
+    def velocity_fn(
+        self,
+        context_BND: torch.Tensor,
+        text_BLE: torch.Tensor,
+        text_mask_BL: torch.Tensor,
+        state_BS: torch.Tensor,
+        cached: bool = True,
+    ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+        """The expert's velocity ``v(a_tau_BKA, tau_B)`` of one decision: the function ``predict_actions``
+        integrates, for guided samplers.  The context (:meth:`action_context`) is computed once, without gradients
+        (``cached=False``: at every call, the naive sampler); the velocity is differentiable in ``a_tau``."""
+        with torch.no_grad():
+            prompt = self.prompt_kv(text_BLE, text_mask_BL)
+            cache = self.action_context(context_BND, state_BS, prompt) if cached else None
+
+        def velocity(noisy_BKA: torch.Tensor, tau_B: torch.Tensor) -> torch.Tensor:
+            context = cache
+            if context is None:
+                with torch.no_grad():
+                    context = self.action_context(context_BND, state_BS, prompt)
+            return self.expert.velocity(noisy_BKA, self.expert.time_conditioning(tau_B), context)
+
+        return velocity
+
     @torch.no_grad()
     def predict_actions(
         self,
@@ -116,18 +141,12 @@ class WorldActionModel(nn.Module):
         noise_BKA: torch.Tensor | None = None,
         cached: bool = True,
     ) -> torch.Tensor:
-        """Imagine-then-act: normalized action chunk (B, K, A).
+        """Imagine-then-act: normalized action chunk (B, K, A), Euler steps of :meth:`velocity_fn`.
 
         ``cached=False`` is the naive reference sampler that reruns the predictor at every Euler step.
         """
         b = context_BND.shape[0]
         if noise_BKA is None:
             noise_BKA = torch.randn(b, self.expert.chunk, self.expert.action_dim, device=context_BND.device)
-        prompt = self.prompt_kv(text_BLE, text_mask_BL)
-        schedule = self.expert.time_schedule(steps, noise_BKA.device)
-
-        def context() -> ActionContext:
-            return self.action_context(context_BND, state_BS, prompt)
-
-        cache = context() if cached else None
-        return euler_sample(lambda x, i: self.expert.velocity(x, schedule[i], cache or context()), noise_BKA, steps)
+        velocity = self.velocity_fn(context_BND, text_BLE, text_mask_BL, state_BS, cached)
+        return euler_sample(lambda x, i: velocity(x, flow_time(i, steps, b, x.device)), noise_BKA, steps)
