@@ -76,7 +76,7 @@ class TrainConfig:
     expert: dict = field(default_factory=dict)
 
 
-# LIBERO reference (REFERENCE "Token geometry"): 2 views at 224 px (14x14), 1 + 4 tubelets, chunk 32, T5-XXL;
+# LIBERO reference (docs/reference.md "Token geometry"): 2 views at 224 px (14x14), 1 + 4 tubelets, chunk 32, T5-XXL;
 # 16 samples per GPU = the global batch 128 on 8 GPUs.
 LIBERO = TrainConfig("libero_reference", "vjepa2_1_vitl16")
 CPU = TrainConfig(

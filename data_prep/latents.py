@@ -1,7 +1,7 @@
 """Run the frozen encoder once over the episode shards and write latent shards (``vjepa-wam-prep latents``).
 
 For every training sample (episode, decision step t, every ``stride`` frames) the clip at the clip
-offsets is encoded twice, as in training (REFERENCE "Frozen visual encoder call"): the context path
+offsets is encoded twice, as in training (docs/reference.md "Frozen visual encoder call"): the context path
 (future tokens dropped after patch embedding) and the target path (whole clip, per-token LayerNorm,
 future positions).  Latent shard ``i`` holds the samples of episode shard ``i``, written atomically
 with a summary beside it, so an interrupted run re-run skips the finished shards.  Dataloader workers

@@ -10,7 +10,7 @@ Read directly with pyarrow and PyAV (H.264 and AV1), never through the ``lerobot
   ``data/{chunk,file}_index``, ``videos/<key>/{chunk_index, file_index, from_timestamp, to_timestamp}``),
   data and video files that hold many episodes each.
 
-Presets fill in the keys of known datasets (REFERENCE "Real data layouts"): ``libero`` (the LeRobot
+Presets fill in the keys of known datasets (docs/reference.md "Real data layouts"): ``libero`` (the LeRobot
 LIBERO ports, 20 Hz), ``droid`` (``droid_1.0.1``, 15 Hz, three cameras, three instructions) and ``gr1``
 (RoboCasa-GR1 GR00T data, ``meta/modality.json`` slicing the 44-d state/action to the 29-d
 arm/hand/waist subset).  Declared fps is checked against the parquet timestamps.

@@ -1,6 +1,6 @@
 """Original LIBERO HDF5 demonstrations -> episode shards (``vjepa-wam-prep libero-hdf5``).
 
-Layout (REFERENCE "Real data layouts"): ``data/demo_i/obs/{agentview_rgb, eye_in_hand_rgb, ee_states,
+Layout (docs/reference.md "Real data layouts"): ``data/demo_i/obs/{agentview_rgb, eye_in_hand_rgb, ee_states,
 gripper_states, joint_states}``, ``data/demo_i/actions``; the instruction is ``language_instruction`` in
 the JSON attribute ``problem_info`` of the group ``data``.  State is 8-d: end-effector position (3) and
 axis-angle (3) from ``ee_states`` (6-d in LIBERO) and the two gripper joint positions ``gripper_states``.

@@ -11,7 +11,7 @@ Shape letters used in tensor names across the package (``video_BVTCHW``, ``laten
 
 Conventions
     * ``video`` is uint8 RGB in [0, 255], shape (B, V, T, C, H, W), frames at the clip offsets of the
-      dataset (REFERENCE "Token geometry"); the frozen encoder entry owns resizing and normalization.
+      dataset (docs/reference.md "Token geometry"); the frozen encoder entry owns resizing and normalization.
     * ``context_latents`` are the raw encoder outputs of the context tubelets; ``target_latents`` are
       layer-normed (no affine) encoder outputs at the future tubelets.  Both (B, N, D), token order
       (tubelet, view, row, column).

@@ -13,7 +13,7 @@ TINY = (
     "internvideo2_tiny",
     "internvideo3_tiny",
 )
-FRAMES = 10  # 5 tubelets: 1 context + 4 future (REFERENCE token geometry)
+FRAMES = 10  # 5 tubelets: 1 context + 4 future (docs/reference.md "Token geometry")
 
 
 def tiny_clip(batch: int = 2, views: int = 2, frames: int = FRAMES, side: int = 48, seed: int = 0) -> torch.Tensor:

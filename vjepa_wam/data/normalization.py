@@ -1,4 +1,4 @@
-"""Action and state normalization from the dataset statistics (REFERENCE "Normalization and state").
+"""Action and state normalization from the dataset statistics (docs/reference.md "Normalization and state").
 
 Modes (one per dataset family, chosen in the config):
 

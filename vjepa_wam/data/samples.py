@@ -1,4 +1,4 @@
-"""Training samples from episodes (REFERENCE "Token geometry").
+"""Training samples from episodes (docs/reference.md "Token geometry").
 
 For a decision step ``t`` of an episode of length T:
 

@@ -1,10 +1,11 @@
 """The on-disk format of episode and latent shards: deterministic tar members, frame codecs, readers.
 
-Everything that writes or reads a shard goes through this module, so the format is defined once
-(STYLE "The way data flows").  A shard is a plain POSIX tar (WebDataset layout): the members of one
-record share a key and differ by suffix, ``<key>.<suffix>``.  Episode shards hold one record per
-episode, ``meta.json`` first (so a reader can drop an episode without reading its frames), then
-``actions.npy`` (T, A) float32, ``state.npy`` (T, S) float32 and one member per camera view.
+Everything that writes or reads a shard goes through this module, so the format is defined once and data
+flows one way (converters write shards, the datamodules read them).  A shard is a plain POSIX tar
+(WebDataset layout): the members of one record share a key and differ by suffix, ``<key>.<suffix>``.
+Episode shards hold one record per episode, ``meta.json`` first (so a reader can drop an episode without
+reading its frames), then ``actions.npy`` (T, A) float32, ``state.npy`` (T, S) float32 and one member per
+camera view.
 
 Frame codec (per-view member ``<view>.npy`` by default): raw uint8 (T, H, W, 3) arrays.  Lossless, so
 cached latents and online-mode clips are computed from exactly the same pixels; decoding is a memory

@@ -1,4 +1,4 @@
-"""Flow-matching action expert (paper Sec. 3.2, REFERENCE "Action expert").
+"""Flow-matching action expert (paper Sec. 3.2, docs/reference.md "Action expert").
 
 DiT blocks of width M_a with adaptive RMSNorm on the flow time (scale, shift, gate from a
 zero-initialized Linear), SwiGLU MLP, learned chunk-position embeddings.  At layer j the action
@@ -26,7 +26,7 @@ from vjepa_wam.models.predictor import Interface
 
 @dataclass
 class ActionExpertConfig:
-    """Action expert hyper-parameters (paper Table 5; REFERENCE "Action expert").
+    """Action expert hyper-parameters (paper Table 5; docs/reference.md "Action expert").
 
     Args:
         depth: DiT blocks; must equal the predictor depth (layer j reads predictor layer j).

@@ -1,4 +1,4 @@
-"""Instruction-conditioned future-latent predictor (paper Sec. 3.1, REFERENCE "Predictor").
+"""Instruction-conditioned future-latent predictor (paper Sec. 3.1, docs/reference.md "Predictor").
 
 Context latents are projected to the predictor width; one learned future query (zero init) is
 repeated at every target position; learned view embeddings are added to both.  Each pre-norm block
@@ -63,7 +63,7 @@ class TokenGeometry:
 
 @dataclass
 class PredictorConfig:
-    """Future predictor hyper-parameters (paper Table 5; REFERENCE "Predictor").
+    """Future predictor hyper-parameters (paper Table 5; docs/reference.md "Predictor").
 
     Args:
         depth: transformer blocks; must equal the action expert's depth.
@@ -171,7 +171,8 @@ class FuturePredictor(nn.Module):
         init_weights(self)
         nn.init.trunc_normal_(self.view_embed, std=0.02)
         nn.init.zeros_(self.mask_token)
-        for layer, block in enumerate(self.blocks, start=1):  # REFERENCE: scale block outputs 1/sqrt(3 layer)
+        # block outputs scaled by 1/sqrt(3 layer) (docs/reference.md "Predictor")
+        for layer, block in enumerate(self.blocks, start=1):
             for proj in (block.proj, block.cross.proj, block.mlp[2]):
                 proj.weight.data.div_(math.sqrt(3.0 * layer))
 

@@ -2,7 +2,7 @@
 
 The head dim ``d`` is split into three equal even slices of ``2 * ((d // 3) // 2)`` channels (20 for
 d = 64) that rotate with the tubelet index, the row and the column; the remaining channels are left
-unrotated (REFERENCE "Predictor").  Within a slice of ``s`` channels the frequencies are
+unrotated (docs/reference.md "Predictor").  Within a slice of ``s`` channels the frequencies are
 ``1 / 10000 ** (j / (s / 2))``, j = 0 .. s/2 - 1.  Rows and columns are rescaled to a canonical grid
 (``pos * (G - 1) / (n - 1)``) so a 14x14 and a 16x16 grid span the same angles.
 

@@ -1,4 +1,4 @@
-"""LIBERO adapter and its evaluation protocol (REFERENCE "Evaluation protocols").
+"""LIBERO adapter and its evaluation protocol (docs/reference.md "Evaluation protocols").
 
 Protocol (``LIBERO_PROTOCOL``): the task's fixed init state number ``episode_index``, seed 7, 10 settling
 steps with [0, 0, 0, 0, 0, 0, -1], at most 220 / 280 / 300 / 520 policy steps for spatial / object / goal /

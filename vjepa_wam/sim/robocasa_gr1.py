@@ -1,6 +1,6 @@
 """RoboCasa-GR1 tabletop tasks (GR-1 humanoid, arms + waist + Fourier hands): 24 tasks x 50 episodes.
 
-Protocol (REFERENCE "Evaluation protocols", GR00T's simulation service): the 24 gym ids of
+Protocol (docs/reference.md "Evaluation protocols", GR00T's simulation service): the 24 gym ids of
 robocasa/robocasa-gr1-tabletop-tasks (``gr1_unified/<Task>_GR1ArmsAndWaistFourierHands_Env``), at most
 720 steps, the whole 16-step chunk executed before replanning, no settling, 50 episodes per task, the
 suite score is the macro mean over tasks (``task_mean`` in ``evaluate.summarize``).  One egocentric view
