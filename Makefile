@@ -1,4 +1,4 @@
-# vjepa_wam — fresh-machine commands: `make demo`, `make test`.
+# vjepa_wam — fresh-machine commands: `make demo`, `make test` (`make test-fast`: the unit tier).
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
+.PHONY: venv test test-fast lint demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
 
 venv: $(STAMP)
 
@@ -22,11 +22,15 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q --no-deps opencv-python-headless==5.1.0.95
 	touch $(STAMP)
 
-test: $(STAMP)
+# The whole suite after the linter (CI: .ci/run); test-fast is the unit tier (no integration tests).
+test: lint
 	$(PY) -m pytest
 
-test-all: $(STAMP)
-	$(PY) -m pytest -m ''
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not integration"
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
 
 demo: $(STAMP)
 	$(PY) -m vjepa_wam.demo

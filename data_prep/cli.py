@@ -27,7 +27,8 @@ def _convert(source, args: argparse.Namespace) -> None:
         shuffle_seed=args.shuffle_seed,
     )
     print(
-        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} shards to {args.out}"
+        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) "
+        f"in {len(m['shards'])} shards to {args.out}"
     )
 
 
@@ -102,7 +103,8 @@ def _add_conversion_args(p: argparse.ArgumentParser) -> None:
         "--frame-codec",
         choices=("npy", "mp4"),
         default="npy",
-        help="per-view frame storage: npy (raw uint8, lossless, default) or mp4 (H.264 CRF 18, lossy, several times smaller)",
+        help="per-view frame storage: npy (raw uint8, lossless, default) or mp4 (H.264 CRF 18, lossy, several times "
+        "smaller)",
     )
 
 

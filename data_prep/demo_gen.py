@@ -157,7 +157,9 @@ def generate_demos(
     os.environ.setdefault("MUJOCO_GL", select_gl_backend(sys.executable))
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     seeds = list(range(seed, seed + episodes))
-    jobs = [(seeds[i::workers], tuple(cameras), image_size, max_steps, blind, noise) for i in range(min(workers, episodes))]
+    jobs = [
+        (seeds[i::workers], tuple(cameras), image_size, max_steps, blind, noise) for i in range(min(workers, episodes))
+    ]
     if len(jobs) == 1:
         results = _run_seeds(jobs[0])
     else:

@@ -5,9 +5,10 @@ gripper_states, joint_states}``, ``data/demo_i/actions``; the instruction is ``l
 the JSON attribute ``problem_info`` of the group ``data``.  State is 8-d: end-effector position (3) and
 axis-angle (3) from ``ee_states`` (6-d in LIBERO) and the two gripper joint positions ``gripper_states``.
 Actions are the 7-d delta end-effector commands.  Views are renamed ``agentview_rgb`` -> ``agentview``
-and ``eye_in_hand_rgb`` -> ``wrist`` (other keys lose their ``_rgb`` suffix), the names the configs use.  The original files hold images upside down (OpenGL convention); they are
-rotated by 180 degrees on conversion, which is exactly what the LIBERO rollout adapter does to its renders, so
-training and rollouts see the same orientation.  Files whose ``data`` attribute ``image_orientation`` is
+and ``eye_in_hand_rgb`` -> ``wrist`` (other keys lose their ``_rgb`` suffix), the names the configs use.
+The original files hold images upside down (OpenGL convention); they are rotated by 180 degrees on
+conversion, which is exactly what the LIBERO rollout adapter does to its renders, so training and rollouts
+see the same orientation.  Files whose ``data`` attribute ``image_orientation`` is
 ``as_observed`` (the demo writer's) are stored unchanged.  Control runs at 20 Hz.
 """
 

@@ -35,7 +35,8 @@ def test_demo_pipeline_writes_a_valid_eval_json(demo_run):
     assert written["episodes"] == 2 and 0.0 <= written["success_rate"] <= 1.0
     assert set(written["per_instruction"]) == {"reach the red cube", "reach the green cube"}
     assert written["seconds"] > 0 and not written["blind"]
-    assert any(" fit " in s["cmd"] for s in written["steps"]) and any(" validate " in s["cmd"] for s in written["steps"])
+    commands = [s["cmd"] for s in written["steps"]]
+    assert any(" fit " in c for c in commands) and any(" validate " in c for c in commands)
 
 
 def test_the_trained_policy_draws_the_same_noise_for_an_episode_in_any_batch(demo_run):

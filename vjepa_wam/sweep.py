@@ -61,8 +61,8 @@ def write_rows(path: Path, rows: list[dict], columns: list[str]) -> None:
 
 
 def write_markdown(path: Path, rows: list[dict], columns: list[str], title: str) -> None:
-    lines = [f"# {title}", "", f"Measured {time.strftime('%Y-%m-%d')}; one row per run (same data, recipe, budget, seed).",
-             "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    measured = f"Measured {time.strftime('%Y-%m-%d')}; one row per run (same data, recipe, budget, seed)."
+    lines = [f"# {title}", "", measured, "", "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
     lines += ["| " + " | ".join(str(r.get(c, "")) for c in columns) + " |" for r in rows]
     write_text_atomic(path, "\n".join(lines) + "\n")
 
@@ -106,7 +106,9 @@ def paper_run(out: Path, fragments: list[str], encoder: str) -> dict:
     log: list[dict] = []
     run(["vjepa-wam", "fit", *cfg], log)
     ckpt = sorted((out / "runs").glob("*/version_*/checkpoints/last.ckpt"))[-1]
-    row: dict = {"train_seconds": log[-1]["seconds"], "final_future_loss": final_scalar(out / "runs", "train/loss_future")}
+    row: dict = {
+        "train_seconds": log[-1]["seconds"], "final_future_loss": final_scalar(out / "runs", "train/loss_future")
+    }
     for suite in ("libero", "libero_plus"):
         run(["vjepa-wam", "validate", *cfg, "--ckpt_path", str(ckpt),
              "--trainer.callbacks+=vjepa_wam.callbacks.RolloutEvaluation", f"--trainer.callbacks.suite={suite}"], log)
@@ -161,7 +163,8 @@ def sweep_ablations(args: argparse.Namespace) -> list[dict]:
             row.update(paper_run(out / "ablations" / key, [fragment], "vjepa2_1_vitl16"))
         rows.append(row)
         write_rows(csv_path, rows, ABLATION_COLUMNS)
-        write_markdown(out / "ablations.md", rows, ABLATION_COLUMNS, "Future-prediction controls (paper Table 7 layout)")
+        title = "Future-prediction controls (paper Table 7 layout)"
+        write_markdown(out / "ablations.md", rows, ABLATION_COLUMNS, title)
     return rows
 
 

@@ -23,7 +23,7 @@ def tiny_wam(
 def randomize_zero_inits(model: torch.nn.Module, std: float = 0.05) -> None:
     """Give zero-initialized gates/queries small random values so every path carries signal."""
     with torch.no_grad():
-        for name, p in model.named_parameters():
+        for p in model.parameters():
             if torch.count_nonzero(p) == 0 and p.dim() > 0:
                 p.normal_(0, std)
 
@@ -37,7 +37,9 @@ def tiny_batch(model: WorldActionModel, b: int = 3, seed: int = 1) -> dict:
     action_mask[1, 5:] = False  # an episode end
     return {
         K.CONTEXT_LATENTS: torch.randn(b, g.context_tokens, ENC_DIM, generator=gen),
-        K.TARGET_LATENTS: torch.nn.functional.layer_norm(torch.randn(b, g.future_tokens, ENC_DIM, generator=gen), (ENC_DIM,)),
+        K.TARGET_LATENTS: torch.nn.functional.layer_norm(
+            torch.randn(b, g.future_tokens, ENC_DIM, generator=gen), (ENC_DIM,)
+        ),
         K.TEXT_TOKENS: torch.randn(b, 5, TEXT_DIM, generator=gen),
         K.TEXT_MASK: text_mask,
         K.STATE: torch.randn(b, STATE_DIM, generator=gen),

@@ -224,11 +224,13 @@ class WAMDataModule(L.LightningDataModule):
             )
         if self.spec.decision_stride % cached["decision_stride"]:
             problems.append(
-                f"decision_stride {self.spec.decision_stride} is not a multiple of the cached {cached['decision_stride']}"
+                f"decision_stride {self.spec.decision_stride} is not a multiple of the cached "
+                f"{cached['decision_stride']}"
             )
         if self.spec.chunk > cached["chunk"] or self.spec.action_stride != cached["action_stride"]:
             problems.append(
-                f"chunk/action_stride {self.spec.chunk}/{self.spec.action_stride} vs cached {cached['chunk']}/{cached['action_stride']}"
+                f"chunk/action_stride {self.spec.chunk}/{self.spec.action_stride} vs cached "
+                f"{cached['chunk']}/{cached['action_stride']}"
             )
         if manifest["views"] != self.views:
             problems.append(f"views {manifest['views']} vs {self.views}")

@@ -153,7 +153,8 @@ class TextTokenCache:
         index_path = self.directory / "index.json"
         if not index_path.is_file():
             raise FileNotFoundError(
-                f"{index_path} not found: embed the prompts once with `vjepa-wam-prep text --root <root> --text-encoder NAME`"
+                f"{index_path} not found: embed the prompts once with "
+                "`vjepa-wam-prep text --root <root> --text-encoder NAME`"
             )
         self.index = json.loads(index_path.read_text())
         self.prompts: dict[str, list[int]] = self.index["prompts"]

@@ -162,7 +162,9 @@ class SampleStream(IterableDataset):
             if len(urls) >= cfg.world_size:  # split by node first, so ranks read disjoint shards
                 urls = urls[cfg.rank :: cfg.world_size]
             else:
-                warnings.warn(f"{len(urls)} shards for {cfg.world_size} ranks: ranks resample overlapping shards")
+                warnings.warn(
+                    f"{len(urls)} shards for {cfg.world_size} ranks: ranks resample overlapping shards", stacklevel=2
+                )
             seed = int(self._rng(0).integers(2**31))
             source = wds.ResampledShards(urls, seed=seed, worker_seed=_zero, deterministic=True)
             yield from (s["url"] for s in source)

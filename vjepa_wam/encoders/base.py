@@ -100,7 +100,8 @@ class FrozenEncoder(nn.Module, abc.ABC):
 
     def identity(self) -> dict:
         """What checkpoints and latent manifests record: enough to rebuild and to compare."""
-        return {"name": self.name, "weights": self.weights, "contract": asdict(self.contract), "key": self.contract.key()}
+        contract = asdict(self.contract)
+        return {"name": self.name, "weights": self.weights, "contract": contract, "key": self.contract.key()}
 
     # -- shared preprocessing and the two calls ----------------------------------------------------
     def preprocess(self, video_BVTCHW: torch.Tensor) -> torch.Tensor:
@@ -113,7 +114,8 @@ class FrozenEncoder(nn.Module, abc.ABC):
         x = x[:, :, list(c.frames_per_tubelet)].flatten(1, 2)  # (BV, T', C, H, W)
         x = x.flatten(0, 1).float().div(255.0)
         if (hh, ww) != (c.resolution, c.resolution):
-            x = F.interpolate(x, size=(c.resolution, c.resolution), mode="bilinear", antialias=True, align_corners=False)
+            size = (c.resolution, c.resolution)
+            x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
         mean = torch.tensor(c.mean, device=x.device).view(1, 3, 1, 1)
         std = torch.tensor(c.std, device=x.device).view(1, 3, 1, 1)
         x = ((x - mean) / std).unflatten(0, (b * v, -1))  # (BV, T', C, R, R)

@@ -16,8 +16,8 @@ InternVideo2 (``internvideo2_1b``): the single-modality ``InternVideo2`` ViT-1B/
 ``InternVideo2/single_modality/models/internvideo2.py`` (tubelet 1, CLS token, learned joint 3D
 ``pos_embed`` for 8 frames of a 16x16 grid, RMSNorm, q/k RMSNorm, layer scale, no qkv bias, tanh-GELU
 MLP), run on the later frame of each tubelet at 196 px (14x14 grid): the spatial position grid is
-resampled, the first P temporal positions used.  Output: hidden states of the last block, CLS dropped.  The attention-pool /
-classifier head (``clip_projector``, ``fc_norm``, ``head``) is not run.  ImageNet normalization.
+resampled, the first P temporal positions used.  Output: hidden states of the last block, CLS dropped.  The
+attention-pool / classifier head (``clip_projector``, ``fc_norm``, ``head``) is not run.  ImageNet normalization.
 """
 
 from __future__ import annotations

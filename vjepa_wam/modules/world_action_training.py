@@ -81,7 +81,9 @@ class WorldActionTraining(StageModule):
         mismatched = [k for k in src if k != "view_embed" and k in dst and src[k].shape != dst[k].shape]
         missing = [k for k in dst if k not in src]
         if mismatched or missing:
-            raise ValueError(f"{path}: predictor does not fit this model: mismatched shapes {mismatched}, missing {missing}")
+            raise ValueError(
+                f"{path}: predictor does not fit this model: mismatched shapes {mismatched}, missing {missing}"
+            )
         new_state = {k: src[k] for k in dst if k != "view_embed"}
         view_embed = dst["view_embed"].clone()
         for i, j in view_rows:
@@ -118,7 +120,8 @@ class WorldActionTraining(StageModule):
         losses = self.model.loss(batch, self.hparams.lambda_future, generator=self.step_generator())
         on_step = split == "train"
         bs = batch[K.STATE].shape[0]
-        for name, value in ((K.LOSS_ACTION, losses.action), (K.LOSS_FUTURE, losses.future), (K.LOSS_TOTAL, losses.total)):
+        named = ((K.LOSS_ACTION, losses.action), (K.LOSS_FUTURE, losses.future), (K.LOSS_TOTAL, losses.total))
+        for name, value in named:
             self.log(f"{split}/{name}", value, on_step=on_step, on_epoch=not on_step, batch_size=bs,
                      prog_bar=name == K.LOSS_TOTAL, sync_dist=True)
         self.log_future_metrics(split, losses.future_pred_BND, batch.get(K.TARGET_LATENTS))

@@ -25,7 +25,9 @@ def rope_slice_dim(head_dim: int) -> int:
     return 2 * ((head_dim // 3) // 2)
 
 
-def rope_tables(coords_N3: torch.Tensor, head_dim: int, pairing: str = "interleaved") -> tuple[torch.Tensor, torch.Tensor]:
+def rope_tables(
+    coords_N3: torch.Tensor, head_dim: int, pairing: str = "interleaved"
+) -> tuple[torch.Tensor, torch.Tensor]:
     """cos / sin tables (N, 3 s) of the three rotated slices (s = ``rope_slice_dim(head_dim)``), fp32.
 
     Modules with a fixed token layout compute them once (a buffer) and call :func:`apply_rope`.

@@ -187,7 +187,7 @@ class SimEnv(abc.ABC):
     def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation | None, bool]:
         """Executes one (A,) action; returns (observation if ``render`` else None, success flag)."""
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 (a default: a simulator holding nothing to release keeps it)
         """Releases the simulator (GL contexts, files)."""
 
     @classmethod

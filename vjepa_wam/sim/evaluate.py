@@ -306,7 +306,8 @@ class _Evaluation:
 
     def save_video(self, episode_id: str, frames_THWC: np.ndarray) -> None:
         self.videos[episode_id] = frames_THWC
-        write_rollout_video(self.video_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", episode_id) + ".mp4"), frames_THWC, VIDEO_FPS)
+        name = re.sub(r"[^A-Za-z0-9_.-]+", "_", episode_id) + ".mp4"
+        write_rollout_video(self.video_dir / name, frames_THWC, VIDEO_FPS)
 
 
 def write_rollout_video(path: Path, frames_THWC: np.ndarray, fps: int) -> None:
