@@ -9,6 +9,8 @@ import pytest
 
 from vjepa_wam import demo, sweep
 
+pytestmark = pytest.mark.integration  # the demo pipeline and the sweep drivers, through subprocesses
+
 
 @pytest.fixture(scope="module")
 def demo_data(tmp_path_factory):

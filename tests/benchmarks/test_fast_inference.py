@@ -111,6 +111,7 @@ def test_with_tiny_encoder_matches_reference(wam_factory, inputs_factory):
     assert (bf16 - expected).abs().max() < 0.05 * expected.abs().max()
 
 
+@pytest.mark.integration
 def test_compiled_core_matches_reference(wam, inputs):
     expected = reference(wam, inputs)
     core = FastPolicyCore(wam, None, InferenceOptions(compile=True))

@@ -41,6 +41,7 @@ def test_gains_compare_the_same_run():
                      "p50_speedup": 2.5}]  # fmt: skip
 
 
+@pytest.mark.integration
 def test_latency_protocol_end_to_end_on_cpu(tmp_path):
     variants = "reference_fp32,fast_fp32,fast_bf16_graphs"
     path = latency.main(["--device", "cpu", "--processes", "2", "--warmup", "1", "--calls", "2", "--threads", "1",
@@ -63,6 +64,7 @@ def test_latency_protocol_end_to_end_on_cpu(tmp_path):
     assert data["peak_tflops"]["float32"] > 0
 
 
+@pytest.mark.integration
 def test_train_benchmark_on_cpu(tmp_path):
     path = train.main(["--device", "cpu", "--variants", "cached,online", "--warmup", "1", "--steps", "2",
                        "--batch", "2", "--threads", "1", "--out", str(tmp_path)])  # fmt: skip

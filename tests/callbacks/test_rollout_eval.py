@@ -6,6 +6,7 @@ import json
 
 import lightning as L
 import numpy as np
+import pytest
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -48,6 +49,7 @@ class TinyModule(L.LightningModule):
         return self.policies[-1]
 
 
+@pytest.mark.integration
 def test_callback_logs_success_scalars_and_writes_results(tmp_path):
     loader = DataLoader(TensorDataset(torch.randn(4, 2)), batch_size=2)
     callback = RolloutEvaluation(suite="demo", env_kwargs={"max_steps": 16}, episodes_per_task=1, every_n_epochs=1,

@@ -43,6 +43,7 @@ def test_info_composes_the_context_only_ablation(capsys):
     assert info["future_tokens"] == 0 and info["context_tokens"] == 392
 
 
+@pytest.mark.integration
 def test_encoders_json_lists_the_eight_families(capsys):
     rows = _json(capsys, ["encoders", "--json"])
     names = {r["name"] for r in rows}

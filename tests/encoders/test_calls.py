@@ -115,6 +115,7 @@ def _state_digest(names: tuple[str, ...]) -> dict[str, str]:
     return digests
 
 
+@pytest.mark.integration
 def test_tiny_weights_are_identical_across_processes():
     names = [*TINY, "vjepa2_1_tiny_p16"]  # the demo's encoder too: make demo's determinism rests on it
     code = (

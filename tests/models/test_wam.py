@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tests.models.tiny import ACTION_DIM, CHUNK, randomize_zero_inits, tiny_batch, tiny_wam
@@ -127,6 +128,7 @@ def test_rope_coordinates_are_local_per_view_and_views_use_embeddings():
     assert not torch.allclose(x[:, :n_hw], x[:, n_hw : 2 * n_hw])  # view embeddings tell them apart
 
 
+@pytest.mark.integration
 def test_overfitting_one_tiny_batch_lowers_both_losses_10x():
     torch.manual_seed(0)
     model = tiny_wam()

@@ -10,7 +10,9 @@ import time
 import urllib.request
 from pathlib import Path
 
-from tests.modules.test_training import run_fit
+import pytest
+
+pytestmark = pytest.mark.integration  # a TensorBoard server
 
 EXPECTED_SCALARS = {"train/loss", "train/loss_action", "train/loss_future", "train/future_cos", "train/grad_norm",
                     "lr-AdamW", "perf/samples_per_s", "perf/data_wait_fraction"}
@@ -27,7 +29,7 @@ def _get(url: str):
         return json.loads(r.read())
 
 
-def test_tensorboard_http_api_lists_scalars_images_and_text(tiny_root, tmp_path):
+def test_tensorboard_http_api_lists_scalars_images_and_text(run_fit, tiny_root, tmp_path):
     cli = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "runs")
     run = Path(cli.trainer.logger.log_dir).relative_to(tmp_path / "runs").as_posix()
     port = _free_port()

@@ -19,12 +19,6 @@ from vjepa_wam.cli import run_cli as main
 REPO = Path(__file__).resolve().parents[2]
 
 
-def run_fit(config: str, root: Path, runs: Path, *extra: str):
-    argv = ["fit", "--config", str(REPO / config), "--data.init_args.root", str(root),
-            "--trainer.logger.init_args.save_dir", str(runs), *extra]
-    return main(argv)
-
-
 def scalars(run_dir: Path, tag: str) -> dict[int, float]:
     (event,) = sorted(run_dir.glob("events.out.tfevents.*"))[-1:]
     acc = EventAccumulator(str(event), size_guidance={"scalars": 0})
@@ -32,7 +26,8 @@ def scalars(run_dir: Path, tag: str) -> dict[int, float]:
     return {e.step: e.value for e in acc.Scalars(tag)}
 
 
-def test_pretrain_then_transfer_through_ckpt_path(tiny_root, tmp_path):
+@pytest.mark.integration
+def test_pretrain_then_transfer_through_ckpt_path(run_fit, tiny_root, tmp_path):
     pre = run_fit("configs/tiny/pretrain.yaml", tiny_root, tmp_path / "runs")
     ckpt = Path(pre.trainer.checkpoint_callback.last_model_path)
     assert pre.trainer.global_step == 4 and ckpt.is_file()
@@ -55,17 +50,19 @@ def test_pretrain_then_transfer_through_ckpt_path(tiny_root, tmp_path):
     assert meta["normalizer"] is not None and meta["text_encoder"]["name"] == "tiny_text"
 
 
-def test_a_mismatched_checkpoint_is_one_clear_error(tiny_root, tmp_path):
+@pytest.mark.integration
+def test_a_mismatched_checkpoint_is_one_clear_error(run_fit, tiny_root, tmp_path):
     joint = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "runs", "--trainer.max_steps", "2")
     ckpt = joint.trainer.checkpoint_callback.last_model_path
     with pytest.raises(ValueError, match="cannot start a 'predictor_pretraining' run"):
         run_fit("configs/tiny/pretrain.yaml", tiny_root, tmp_path / "runs", "--ckpt_path", ckpt)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(
     "ckpt, resumed_steps", [("epoch=0-step=2.ckpt", range(2, 10)), ("epoch=1-step=6.ckpt", range(6, 10))]
 )
-def test_interrupted_and_resumed_run_reproduces_the_losses(tiny_root, tmp_path, ckpt, resumed_steps):
+def test_interrupted_and_resumed_run_reproduces_the_losses(run_fit, tiny_root, tmp_path, ckpt, resumed_steps):
     full = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "a", "--trainer.max_steps", "10")
     ckpt_dir = Path(full.trainer.checkpoint_callback.dirpath)
     resumed = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "b", "--trainer.max_steps", "10",
@@ -78,6 +75,7 @@ def test_interrupted_and_resumed_run_reproduces_the_losses(tiny_root, tmp_path, 
         assert b[step] == pytest.approx(a[step], rel=1e-6, abs=1e-7), step
 
 
+@pytest.mark.integration
 def test_ddp_two_cpu_processes_read_disjoint_data(tiny_root, tmp_path):
     log_dir = tmp_path / "ids"
     cmd = [sys.executable, "-m", "vjepa_wam", "fit", "--config", "configs/tiny/joint.yaml",
@@ -138,7 +136,8 @@ def test_lr_multipliers_give_modules_their_own_rates(tmp_path):
         bad.build_optimizer()
 
 
-def test_validate_runs_a_libero_task_from_a_tiny_checkpoint(tiny_root, tmp_path):
+@pytest.mark.integration
+def test_validate_runs_a_libero_task_from_a_tiny_checkpoint(run_fit, tiny_root, tmp_path):
     joint = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "runs", "--trainer.max_steps", "2")
     ckpt = joint.trainer.checkpoint_callback.last_model_path
     main(["validate", "--config", str(REPO / "configs/tiny/joint.yaml"),

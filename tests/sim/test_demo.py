@@ -27,6 +27,7 @@ def run_expert(env: DemoEnv, seed: int) -> tuple[bool, int]:
     return False, env.spec.max_steps
 
 
+@pytest.mark.integration
 def test_expert_succeeds_on_a_handful_of_seeds(demo_env):
     results = [run_expert(demo_env, seed) for seed in range(10)]
     assert sum(ok for ok, _ in results) / len(results) >= 0.95
@@ -97,6 +98,7 @@ def test_observations_are_policy_safe_and_vision_is_needed(demo_env):
     assert table_rows.mean() > 150  # upright: the bright table fills the lower half of the view
 
 
+@pytest.mark.integration
 def test_culling_geoms_outside_the_view_leaves_every_frame_identical(demo_env):
     """Frustum culling is only a speed-up: frames along noisy expert episodes (the arm swinging into and out of
     view), in both views' cameras, are bit-identical with and without it, and geom groups are restored."""
@@ -167,6 +169,7 @@ def test_paired_seeds_share_a_scene_with_both_targets(demo_env):
     assert np.abs(demo_env.cube_position("red")[:2] - red_scene[1][:2]).max() > 1e-3
 
 
+@pytest.mark.integration
 def test_each_cube_keeps_its_row_and_visits_every_cell(demo_env):
     cells = {"red": set(), "green": set()}
     for seed in range(0, 80, 2):

@@ -6,9 +6,12 @@ import json
 
 import h5py
 import numpy as np
+import pytest
 
 from data_prep.demo_gen import generate_demos, main
 from vjepa_wam.sim.demo import task_layout
+
+pytestmark = pytest.mark.integration  # scripted demonstrations in simulator worker processes
 
 
 def test_demos_in_libero_hdf5_layout(tmp_path):

@@ -60,6 +60,7 @@ def test_killed_worker_fails_its_episode_and_is_replaced(tmp_path):
     assert len(summary.records) == 4
 
 
+@pytest.mark.integration
 def test_hung_worker_times_out_and_env_errors_fail_only_their_episode(tmp_path):
     episodes = CountingEnv.episodes(tasks=["a"], episodes_per_task=4)
     summary = run_evaluation(TARGET, {"hang_seed": 1, "error_seed": 2}, episodes, ConstantPolicy(), num_workers=1,

@@ -47,6 +47,7 @@ class RecordingEnv:
         return self.env.step(action, render)
 
 
+@pytest.mark.integration
 def test_protocol_loop_on_the_real_simulator(libero_env):
     env = RecordingEnv(libero_env)
     seen = []
@@ -82,6 +83,7 @@ def test_protocol_loop_on_the_real_simulator(libero_env):
     assert not (second.frames["agentview"][0] == second.frames["agentview"][1]).all()  # moved between t=12 and 16
 
 
+@pytest.mark.integration
 def test_gated_rendering_gives_the_same_frames_as_rendering_every_step(libero_env):
     actions = np.random.default_rng(0).uniform(-0.5, 0.5, size=(8, 7))
     runs = []
@@ -98,6 +100,7 @@ def test_gated_rendering_gives_the_same_frames_as_rendering_every_step(libero_en
             assert (runs[0][t][camera] == runs[1][t][camera]).all()
 
 
+@pytest.mark.integration
 def test_success_flag_is_raised_when_the_goal_holds(libero_env):
     libero_env.reset(seed=7, init_state=0, render=False)
     _, success = libero_env.step(SETTLE, render=False)
@@ -112,6 +115,7 @@ def test_success_flag_is_raised_when_the_goal_holds(libero_env):
     assert any(flags)
 
 
+@pytest.mark.integration
 def test_a_segment_through_a_worker(tmp_path):
     policy = ConstantPolicy(steps=32, action_dim=7, value=0.0)
     episodes = list_episodes("libero_spatial", tasks=["0"], episodes_per_task=1)
