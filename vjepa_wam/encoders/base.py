@@ -3,8 +3,8 @@
 Every registry entry owns exactly one :class:`PreprocessContract`, used in every stage (latent caching,
 online training, rollouts), for context and targets alike.  A family implements :meth:`embed`
 (pixels -> patch tokens, before the transformer blocks) and :meth:`blocks_forward` (tokens -> features);
-this base class implements the paper's two calls on top of them (docs/reference.md "Frozen visual
-encoder call"):
+this base class implements the paper's two calls on top of them
+(docs/reference.md "Frozen visual encoder call"):
 
 * :meth:`encode_context`: future tokens are dropped right after patch embedding, so the transformer
   sees only the context tubelets and future pixels cannot influence the result;
