@@ -6,12 +6,13 @@ The naive sampler reruns the predictor at every Euler step; the cached one runs 
 speed-up approaches ``euler_steps`` when the predictor dominates.  ``max_abs_diff`` compares both with the model's
 own ``predict_actions``.  Writes benchmarks/results/inference_cpu.json.
 
-    python benchmarks/inference.py [--repeats 20]
+    python benchmarks/inference.py [--repeats 20] [--threads 1]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -52,30 +53,32 @@ def build() -> tuple[WorldActionModel, tuple]:
     return model, args
 
 
-def interleaved_ms(fns: dict, repeats: int, warmup: int = 2) -> dict[str, float]:
-    """Median wall time (ms) of each function, called in turn (one call of each per round, so that a machine's
-    drifting speed touches all of them alike)."""
+def interleaved_ms(fns: dict, repeats: int, warmup: int = 2) -> dict[str, dict[str, float]]:
+    """Median wall time and thread CPU time (ms) of each function, called in turn (one call of each per round, so
+    that a machine's drifting speed touches all of them alike).  With one intra-op thread the CPU time is the
+    compute alone, what other processes' load on a shared machine does not inflate."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
-    times: dict[str, list[float]] = {name: [] for name in fns}
+    times: dict[str, dict[str, list[float]]] = {name: {"wall": [], "cpu": []} for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.thread_time()
             fn()
-            times[name].append((time.perf_counter() - t0) * 1e3)
-    return {name: statistics.median(t) for name, t in times.items()}
+            times[name]["cpu"].append((time.thread_time() - c0) * 1e3)
+            times[name]["wall"].append((time.perf_counter() - w0) * 1e3)
+    return {name: {k: statistics.median(v) for k, v in t.items()} for name, t in times.items()}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--euler-steps", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU time is the compute at 1)")
     ap.add_argument("--out", default=None, help="results directory (default benchmarks/results)")
     args = ap.parse_args()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads)
+    load = [round(x, 2) for x in os.getloadavg()]
     torch.manual_seed(0)
     model, inputs = build()
     noise = torch.randn(CONFIG["batch"], CONFIG["chunk"], CONFIG["action_dim"])
@@ -87,16 +90,20 @@ def main() -> None:
     context, state = inputs[0], inputs[3]
     medians = interleaved_ms({name: (lambda c=core: c(context, state, noise)) for name, core in cores.items()},
                              args.repeats)
-    cached, naive = medians["cached"], medians["naive"]
+    cached, naive = medians["cached"]["wall"], medians["naive"]["wall"]
+    cached_cpu, naive_cpu = medians["cached"]["cpu"], medians["naive"]["cpu"]
     reference = model.predict_actions(*inputs, steps=steps, noise_BKA=noise)
     diff = max(float((core(context, state, noise) - reference).abs().max()) for core in cores.values())
     payload = {
         "config": CONFIG, "euler_steps": steps, "cached_ms": round(cached, 3), "naive_ms": round(naive, 3),
-        "speedup": round(naive / cached, 3), "max_abs_diff": diff, "repeats": args.repeats,
-        "threads": torch.get_num_threads(), "machine": machine(),
+        "speedup": round(naive / cached, 3), "cached_cpu_ms": round(cached_cpu, 3), "naive_cpu_ms": round(naive_cpu, 3),
+        "speedup_cpu_time": round(naive_cpu / cached_cpu, 3), "max_abs_diff": diff, "repeats": args.repeats,
+        "threads": torch.get_num_threads(), "load_average_at_start": load, "machine": machine(),
+        "command": "python benchmarks/inference.py " + " ".join(sys.argv[1:]),
     }
     path = write_json("inference_cpu.json", payload, args.out)
-    print(f"cached {cached:.1f} ms, naive {naive:.1f} ms, speedup {naive / cached:.2f}x ({steps} steps) -> {path}")
+    print(f"cached {cached:.1f} ms, naive {naive:.1f} ms, speedup {naive / cached:.2f}x wall, "
+          f"{naive_cpu / cached_cpu:.2f}x CPU time ({steps} steps) -> {path}")
 
 
 if __name__ == "__main__":
