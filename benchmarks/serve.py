@@ -4,7 +4,8 @@ One server process (``python -m vjepa_wam serve``), this process as its clients:
 
 * round trip: the same observations answered alternately in-process (``WAMPolicy.act`` on one request:
   preprocessing + decision) and through the server (pack, send, the server's checks + the same decision, receive,
-  unpack), interleaved call by call in one run; P50 / P95 of each and the overhead at the P50;
+  unpack), interleaved call by call in one run; P50 / P95 of each, the overhead at the P50, and the transport (a
+  round trip less the server's own decision time, ``server_timing.infer_ms``);
 * throughput: 1, 2 and 4 clients (threads, one connection each) sending observations back to back for
   ``--seconds``, the levels interleaved over ``--rounds``; decisions per second and the server's mean batch.
 
@@ -128,7 +129,7 @@ def _stats(times_ms: list[float]) -> dict:
 
 def round_trips(policy: WAMPolicy, client: Client, requests: list[PolicyRequest], sync) -> dict:
     """In-process and served calls on the same observations, alternating."""
-    local, served = [], []
+    local, served, server_infer = [], [], []
     messages = [client.message(r) for r in requests]
     for request, message in zip(requests, messages):
         t0 = time.perf_counter()
@@ -138,10 +139,13 @@ def round_trips(policy: WAMPolicy, client: Client, requests: list[PolicyRequest]
         t0 = time.perf_counter()
         out = client.infer(message)
         served.append((time.perf_counter() - t0) * 1e3)
+        server_infer.append(out["server_timing"]["infer_ms"])
         assert out["actions"].shape == (policy.chunk, policy.action_dim)
     a, b = _stats(local), _stats(served)
     overhead = b["p50_ms"] - a["p50_ms"]
-    return {"in_process": a, "served": b, "overhead_p50_ms": round(overhead, 3),
+    transport = [s - i for s, i in zip(served, server_infer)]  # the round trip less the server's decision
+    return {"in_process": a, "served": b, "server_decision": _stats(server_infer), "transport": _stats(transport),
+            "overhead_p50_ms": round(overhead, 3),
             "overhead_fraction_of_in_process_p50": round(overhead / a["p50_ms"], 4)}  # fmt: skip
 
 
