@@ -46,10 +46,6 @@ class ConditionKV:
         k = self.layers[0][0]
         return torch.ones(k.shape[0], k.shape[2], dtype=torch.bool, device=k.device)
 
-    @property
-    def batch(self) -> int:
-        return self.layers[0][0].shape[0]
-
     @staticmethod
     def stack(items: Sequence[ConditionKV]) -> ConditionKV:
         """One batch of several sequences (one row each or more), zero-padded to the longest; padding is masked."""
