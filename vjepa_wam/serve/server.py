@@ -67,13 +67,14 @@ class Batcher:
     Args:
         policy: the served policy.
         max_batch: most observations per forward pass.
-        window_s: how long the first observation of a batch waits for those of the other connected clients.
+        window_s: how long the first observation of a batch waits for those of the other connected clients (a row's
+            actions agree with the row alone to rounding, ~1e-7: batching changes the summation order).
     """
 
     def __init__(self, policy: WAMPolicy, max_batch: int = 32, window_s: float = 0.01) -> None:
         self.policy, self.max_batch, self.window_s = policy, max_batch, window_s
         self.queue: asyncio.Queue[_Pending] = asyncio.Queue()
-        self.clients = 0  # open connections that have sent an observation
+        self.clients = 0  # open connections
         self.batches: list[int] = []  # sizes, for the benchmarks and tests
 
     async def submit(self, obs: Observation) -> dict[str, Any]:
@@ -177,8 +178,9 @@ class PolicyServer:
 
         peer = ws.remote_address
         log.info("connection from %s", peer)
-        history, counted = FrameHistory(self.policy.past_offset, self.call_stride), False
+        history = FrameHistory(self.policy.past_offset, self.call_stride)
         await ws.send(packb(self.metadata))
+        self.batcher.clients += 1
         try:
             while True:
                 raw = await ws.recv()
@@ -189,8 +191,6 @@ class PolicyServer:
                     await ws.send(f"ValueError: {err}")
                     await ws.close(websockets.frames.CloseCode.INTERNAL_ERROR, "bad observation (see previous frame)")
                     return
-                if not counted:
-                    self.batcher.clients, counted = self.batcher.clients + 1, True
                 try:
                     result = await self.batcher.submit(obs)
                 except Exception as err:  # noqa: BLE001 -- reported to this client, logged, the server lives on
@@ -202,8 +202,7 @@ class PolicyServer:
         except websockets.ConnectionClosed:
             pass
         finally:
-            if counted:
-                self.batcher.clients -= 1
+            self.batcher.clients -= 1
             log.info("connection from %s closed", peer)
 
     def _observation(self, raw: bytes | str, history: FrameHistory) -> Observation:
