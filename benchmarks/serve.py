@@ -212,6 +212,7 @@ def main(argv: list[str] | None = None) -> Path:
             round_trips(policy, client, warm, sync)
             rt = round_trips(policy, client, observations(policy, args.calls, size), sync)
             message = client.message(observations(policy, 1, size, seed=2)[0])
+            client.conn.close()  # an open, idle connection would make every batch wait for it
             levels: dict[int, list[dict]] = {1: [], 2: [], 4: []}
             for _ in range(args.rounds):
                 for n in levels:
