@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import hmac
 import http
 import logging
 import os
@@ -168,7 +169,8 @@ class PolicyServer:
         """``/healthz`` and the API key, before the websocket handshake."""
         if request.path == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if self.api_key is not None and request.headers.get("Authorization") != f"Api-Key {self.api_key}":
+        sent = request.headers.get("Authorization") or ""
+        if self.api_key is not None and not hmac.compare_digest(sent.encode(), f"Api-Key {self.api_key}".encode()):
             log.warning("refused a connection from %s: missing or wrong API key", connection.remote_address)
             return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong 'Authorization: Api-Key'\n")
         return None
