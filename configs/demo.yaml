@@ -1,7 +1,7 @@
 # The embedded default (`make demo`): the two-cube reach task of vjepa_wam/sim/demo.py, trained and evaluated on a
 # CPU.  Frozen encoder: the seeded V-JEPA 2.1-architecture tiny encoder with 16 px patches, 4 x 4 latent tokens per
 # 64 px frame (swap in real weights with --model.init_args.encoder vjepa2_1_vitl16
-# --model.init_args.encoder_weights PATH, and the same for data);
+# --model.init_args.encoder_weights PATH: the data section follows the model's);
 # text: the offline MiniLM.  Data root written by `make demo` (python -m vjepa_wam.demo).
 seed_everything: 7
 trainer:
@@ -58,11 +58,7 @@ data:
   init_args:
     root: results/demo/data
     latents: cached
-    encoder: vjepa2_1_tiny_p16
-    text_encoder: minilm_l6
     clip_offsets: [-4, 0, 4, 8, 12, 16]
-    chunk: 16
-    views: [agentview]
     batch_size: 32
     num_workers: 1                   # loads batches beside the step: the same batches as in-process
     shuffle_buffer: 1024

@@ -1,5 +1,6 @@
 # LIBERO reference (paper appendix B): frozen V-JEPA 2.1 ViT-L, T5-XXL, two 224 px views, chunk 32,
-# 21,360 steps at global batch 128 (16 per GPU on 8 GPUs: add --config configs/trainer/ddp_8gpu.yaml).
+# 21,360 steps at global batch 128 (16 per device; on fewer than 8 devices the trainer accumulates batches:
+# 8 on one GPU, 1 with --config configs/trainer/ddp_8gpu.yaml).
 # Data root: $VJEPA_WAM_DATA/libero (shards written by `vjepa-wam-prep libero-hdf5` or `lerobot --preset libero`).
 seed_everything: 7
 trainer:
@@ -41,19 +42,15 @@ model:
       class_path: torch.optim.AdamW
       init_args: {lr: 1.0e-4, betas: [0.9, 0.95], weight_decay: 0.01}
     warmup_fraction: 0.05
-    seed: 7
 data:
   class_path: vjepa_wam.data.datamodules.JointDataModule
   init_args:
     root: ${VJEPA_WAM_DATA}/libero
     latents: online                # or cached, after `vjepa-wam-prep latents --encoder vjepa2_1_vitl16`
-    encoder: vjepa2_1_vitl16
-    image_size: 224
-    text_encoder: t5_v1_1_xxl
+    # encoder, weights, image size, text encoder, views and chunk follow the model section (argument links)
     clip_offsets: [-4, 0, 4, 8, 12, 16, 20, 24, 28, 32]
-    chunk: 32
-    views: [agentview, wrist]
     batch_size: 16
+    global_batch_size: 128
     num_workers: 8
     shuffle_buffer: 2048
     samples_per_epoch: 273280      # 10 epochs of 2136 steps x 128

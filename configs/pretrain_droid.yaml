@@ -1,5 +1,6 @@
 # DROID predictor-only pretraining (paper appendix E): two 256 px views (one exterior + wrist), 15 Hz -> 5 Hz,
-# 1 context + 4 future tubelets, 100,000 steps at global batch 192 (24 per GPU on 8 GPUs), 5,000 warm-up, bf16.
+# 1 context + 4 future tubelets, 100,000 steps at global batch 192 (24 per device, accumulated on fewer than 8),
+# 5,000 warm-up, bf16.
 seed_everything: 7
 trainer:
   max_steps: 100000
@@ -35,13 +36,10 @@ data:
     root: ${VJEPA_WAM_DATA}/droid          # `vjepa-wam-prep lerobot --preset droid`
     latents: online                        # augmentation (crop + rotation) needs online latents
     augment: true
-    encoder: vjepa2_1_vitl16
-    image_size: 256
-    text_encoder: t5_v1_1_xxl
     clip_offsets: [-3, 0, 3, 6, 9, 12, 15, 18, 21, 24]   # 15 Hz source, 5 Hz clips
     decision_stride: 3
-    views: [exterior_1_left, wrist_left]
     batch_size: 24
+    global_batch_size: 192
     num_workers: 8
     shuffle_buffer: 4096
     samples_per_epoch: 19200000

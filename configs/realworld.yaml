@@ -1,5 +1,7 @@
 # Real-world bimanual setup (paper appendix C): four 256 px views, chunk 32, 16-d joint+gripper actions,
-# batch 64, 60k (Table Cleanup) or 40k (Saucer Racking) steps.
+# global batch 64 (8 per device), 60k (Table Cleanup) or 40k (Saucer Racking) steps.  Initialize from the
+# DROID-pretrained predictor with --ckpt_path (the 16-d state projection and the four view embeddings start fresh;
+# map cameras with model.init_args.view_map to reuse the pretrained view embeddings).
 seed_everything: 7
 trainer:
   max_steps: 60000
@@ -27,12 +29,8 @@ data:
   init_args:
     root: ${VJEPA_WAM_DATA}/realworld
     latents: online
-    encoder: vjepa2_1_vitl16
-    image_size: 256
-    text_encoder: t5_v1_1_xxl
     clip_offsets: [-4, 0, 4, 8, 12, 16, 20, 24, 28, 32]
-    chunk: 32
-    views: [head, left_wrist, right_wrist, third_person]
     batch_size: 8
+    global_batch_size: 64
     num_workers: 8
     samples_per_epoch: 640000

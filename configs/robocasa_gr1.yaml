@@ -1,5 +1,7 @@
 # RoboCasa-GR1 reference: one 224 px egocentric view, chunk 16, 29-d arm/hand/waist actions,
-# 50,000 steps at global batch 256.  Offsets -4, 0, 4, 8, 12, 16 at 20 Hz (1 context + 2 future tubelets).
+# 50,000 steps at global batch 256 (32 per device).  Offsets -4, 0, 4, 8, 12, 16 at 20 Hz (1 context + 2 future
+# tubelets).  Initialize from the DROID-pretrained predictor with --ckpt_path (the 29-d state projection and the
+# ego view embedding start fresh).
 seed_everything: 7
 trainer:
   max_steps: 50000
@@ -28,13 +30,9 @@ data:
   init_args:
     root: ${VJEPA_WAM_DATA}/robocasa_gr1
     latents: online
-    encoder: vjepa2_1_vitl16
-    image_size: 224
-    text_encoder: t5_v1_1_xxl
     clip_offsets: [-4, 0, 4, 8, 12, 16]
-    chunk: 16
-    views: [ego_view]
     batch_size: 32
+    global_batch_size: 256
     num_workers: 8
     shuffle_buffer: 4096
     samples_per_epoch: 1280000

@@ -417,3 +417,27 @@ def prepare_tiny_libero(
     if encoder is not None:
         write_latents(root, encoder, device="cpu", spec=SampleSpec(chunk=chunk, decision_stride=stride))
     return root
+
+
+def write_encoder_weights(path: str | Path, encoder: str = "vjepa2_1_tiny", seed: int = 0,
+                          rename_key: bool = False) -> Path:
+    """A V-JEPA-family encoder's weights in the official ``.pt`` layout (container key, ``module.backbone.``
+    prefix), perturbed by ``seed``; ``rename_key`` renames one attention weight, as a mismatched file would."""
+    import torch
+
+    from vjepa_wam.encoders import build_encoder
+    from vjepa_wam.encoders.vjepa import official_state_dict
+
+    model = build_encoder(encoder)
+    with torch.no_grad():
+        gen = torch.Generator().manual_seed(seed)
+        for p in model.parameters():
+            p.add_(0.01 * torch.randn(p.shape, generator=gen))
+    ((key, state),) = official_state_dict(model).items()
+    if rename_key:
+        name = next(k for k in state if k.endswith("qkv.weight"))
+        state[name + "_renamed"] = state.pop(name)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save({key: state}, path)
+    return path

@@ -57,4 +57,4 @@ def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
     from vjepa_wam import demo
 
     cfg = yaml.safe_load((REPO / "configs/demo.yaml").read_text())
-    assert cfg["model"]["init_args"]["encoder"] == cfg["data"]["init_args"]["encoder"] == demo.ENCODER
+    assert cfg["model"]["init_args"]["encoder"] == demo.ENCODER and "encoder" not in cfg["data"]["init_args"]

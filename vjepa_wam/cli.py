@@ -3,6 +3,11 @@
 ``vjepa-wam fit --config configs/libero.yaml --ckpt_path X`` resumes exactly when X is a checkpoint of the
 same stage, and initializes the predictor (fresh action expert, step 0) when X is a predictor-pretraining
 checkpoint; anything else is one clear error.
+
+One place per fact: the model section owns the encoder identity (name, weights, image size), the text encoder, the
+views and their order and the chunk; the data section follows them through argument links (:data:`LINKED`), so
+``--model.init_args.encoder NAME`` alone swaps the encoder everywhere.  A data-section value for a linked field that
+differs from the model's is refused before anything is built (the link would otherwise replace it silently).
 """
 
 from __future__ import annotations
@@ -18,6 +23,8 @@ import yaml
 from vjepa_wam.modules.base import CKPT_KEY
 
 EXTRA_COMMANDS = ("info", "encoders")
+#: model.init_args fields that data.init_args follows (the data section never sets them itself)
+LINKED = ("encoder", "encoder_weights", "image_size", "text_encoder", "views", "chunk")
 
 
 def _load_yaml_configs(paths: list[str]) -> dict:
@@ -118,11 +125,68 @@ def _checkpoint_stage(path: str) -> str | None:
     return (ckpt.get(CKPT_KEY) or {}).get("stage")
 
 
+def _flag_value(args: list[str], i: int) -> tuple[str, str | None]:
+    """(flag name, value) of ``args[i]`` in ``--name value`` or ``--name=value`` form."""
+    name, eq, inline = args[i].partition("=")
+    return name, inline if eq else (args[i + 1] if i + 1 < len(args) else None)
+
+
+def data_section_links(args: list[str]) -> dict[str, tuple[object, str]]:
+    """Linked fields that the configs or flags in ``args`` set in the data section: field -> (value, where)."""
+    given: dict[str, tuple[object, str]] = {}
+    for i, arg in enumerate(args):
+        name, value = _flag_value(args, i)
+        if name in ("-c", "--config") and value and Path(value).is_file():
+            init = ((yaml.safe_load(Path(value).read_text()) or {}).get("data") or {}).get("init_args") or {}
+            given |= {k: (init[k], value) for k in LINKED if k in init}
+        for prefix in ("--data.init_args.", "--data."):
+            if arg.startswith(prefix) and name[len(prefix):] in LINKED and value is not None:
+                given[name[len(prefix):]] = (yaml.safe_load(value), "the command line")
+    return given
+
+
 def _make_cli_class():
     from lightning.pytorch.cli import LightningCLI
 
+    from vjepa_wam.modules.base import model_views
+
     class VJepaCLI(LightningCLI):
-        """LightningCLI with predictor transfer through ``--ckpt_path``."""
+        """LightningCLI with the data section linked to the model's and predictor transfer through ``--ckpt_path``."""
+
+        def add_arguments_to_parser(self, parser) -> None:
+            for key in LINKED:
+                compute = {"compute_fn": model_views} if key == "views" else {}
+                parser.link_arguments(f"model.init_args.{key}", f"data.init_args.{key}", apply_on="parse", **compute)
+
+        def parse_arguments(self, parser, args) -> None:
+            self._raw_args = [str(a) for a in (sys.argv[1:] if args is None else args)]
+            super().parse_arguments(parser, args)
+
+        def instantiate_classes(self) -> None:
+            """A class's own error, not jsonargparse's list of the Union's subtypes that wraps it."""
+            try:
+                super().instantiate_classes()
+            except ValueError as err:
+                inner = err
+                while isinstance(inner.__cause__ or inner.__context__, (ValueError, FileNotFoundError)):
+                    inner = inner.__cause__ or inner.__context__
+                if inner is err:
+                    raise
+                raise inner from None
+
+        def before_instantiate_classes(self) -> None:
+            """Refuse a data-section value for a linked field that differs from the model's (it would be replaced)."""
+            cfg = self.config[self.subcommand] if self.subcommand else self.config
+            model_args = cfg.model.get("init_args") or {}
+            for key, (value, where) in data_section_links(getattr(self, "_raw_args", [])).items():
+                ours = model_views(model_args.get("views")) if key == "views" else model_args.get(key)
+                theirs = model_views(value) if key == "views" else value
+                if key in model_args and theirs != ours:
+                    raise ValueError(
+                        f"data.init_args.{key} {value!r} ({where}) differs from model.init_args.{key} {ours!r}: the "
+                        f"data section follows the model section; set --model.init_args.{key} instead, and drop "
+                        f"data.init_args.{key}"
+                    )
 
         def _parse_ckpt_path(self) -> None:
             """Lightning re-applies a checkpoint's hyper-parameters; only for a same-stage resume."""

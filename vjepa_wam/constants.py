@@ -44,3 +44,16 @@ LOSS_TOTAL = "loss"
 # -- environment ---------------------------------------------------------------------------------------
 ENV_DATA_ROOT = "VJEPA_WAM_DATA"  # default root of datasets and shards in shipped configs
 ENV_RUNS_ROOT = "VJEPA_WAM_RUNS"  # default root of TensorBoard runs
+
+# -- seeds ---------------------------------------------------------------------------------------------
+DEFAULT_SEED = 7  # the paper's seed; used only when neither the config nor ``seed_everything`` sets one
+SEED_ENV = "PL_GLOBAL_SEED"  # where Lightning's seed_everything (and LightningCLI's ``seed_everything:``) leaves it
+
+
+def run_seed(seed: int | None) -> int:
+    """``seed`` when set on purpose, else the run's ``seed_everything`` value, else :data:`DEFAULT_SEED`."""
+    import os
+
+    if seed is not None:
+        return int(seed)
+    return int(os.environ.get(SEED_ENV, DEFAULT_SEED))

@@ -138,7 +138,7 @@ def sweep_encoders(args: argparse.Namespace) -> list[dict]:
                "frozen_params_M": round(parameter_count(build_encoder(name, device="meta")) / 1e6, 3)}
         run_dir = out / "encoder_sweep" / name
         if args.scale == "demo":
-            overrides = ["--model.init_args.encoder", name, "--data.init_args.encoder", name]
+            overrides = ["--model.init_args.encoder", name]
             row.update(demo_run(run_dir, REPO / args.data, overrides, args.max_steps, args.eval_episodes, name))
         else:
             row.update(paper_run(run_dir, [str(REPO / f"configs/encoders/{name}.yaml")], name))

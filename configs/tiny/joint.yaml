@@ -39,9 +39,6 @@ data:
   init_args:
     root: data/tiny/root
     latents: cached
-    encoder: vjepa2_1_tiny
-    text_encoder: tiny_text
-    chunk: 16
     decision_stride: 4
     batch_size: 2
     num_workers: 0

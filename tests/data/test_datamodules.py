@@ -143,13 +143,13 @@ def test_facts_and_env_root(tiny_root, dm_kwargs, monkeypatch):
 
 
 def test_encoder_and_geometry_mismatch_name_both(dm_kwargs):
-    with pytest.raises(ValueError, match="vjepa2_tiny.*caches found were built by.*vjepa2_1_tiny"):
+    with pytest.raises(ValueError, match="model.init_args.encoder 'vjepa2_tiny'.*caches found were built by.*vjepa2_1_tiny"):
         JointDataModule(**(dm_kwargs | {"encoder": "vjepa2_tiny"})).train_dataloader()
-    with pytest.raises(ValueError, match="built by encoder .*'weights': None.*the model uses .*'weights': 'ckpt.pt'"):
+    with pytest.raises(FileNotFoundError, match="model.init_args.encoder_weights: weights 'ckpt.pt': no such file"):
         JointDataModule(**(dm_kwargs | {"encoder_weights": "ckpt.pt"})).train_dataloader()
-    with pytest.raises(ValueError, match="chunk/action_stride 16/1 vs cached 8/1"):
+    with pytest.raises(ValueError, match="model.init_args.chunk 16 is longer than the cached chunk 8"):
         JointDataModule(**(dm_kwargs | {"chunk": 16})).train_dataloader()
-    with pytest.raises(ValueError, match="decision_stride 2 is not a multiple"):
+    with pytest.raises(ValueError, match="data.init_args.decision_stride 2 is not a multiple of the cached 4"):
         JointDataModule(**(dm_kwargs | {"decision_stride": 2})).train_dataloader()
 
 

@@ -16,6 +16,12 @@ SAMPLE_ID, INSTRUCTION, TEXT_TOKENS / TEXT_MASK, STATE, ACTIONS / ACTION_MASK fo
 finite epoch in which every sample of the split is seen exactly once across ranks and workers (training: the
 shards in a new seeded order each epoch).
 
+The model section owns the encoder identity, the text encoder, the views and the chunk: under ``vjepa-wam`` the
+arguments marked "follows the model" are linked from ``model.init_args`` (``vjepa_wam/cli.py``), and the stage
+module compares them again at setup.  ``setup`` checks the dataset itself before any step: the manifest first
+(saying what to run when it is missing), then the views, stats and prompt embeddings, and derives the gradient
+accumulation of ``global_batch_size``.
+
 Shape letters as in ``vjepa_wam/constants.py``.
 """
 
@@ -30,7 +36,9 @@ from functools import cached_property
 from pathlib import Path
 
 import lightning as L
+from lightning.pytorch.utilities import rank_zero_info
 
+from vjepa_wam import constants as K
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.normalization import Normalizer
 from vjepa_wam.data.samples import CLIP_OFFSETS_LIBERO, SampleSpec
@@ -55,19 +63,25 @@ class WAMDataModule(L.LightningDataModule):
     Args:
         root: dataset root; may contain environment variables (``${VJEPA_WAM_DATA}/libero``).
         latents: ``cached`` (latent shards) or ``online`` (video; the module runs the frozen encoder).
-        encoder: frozen visual encoder registry name (cached mode: selects and checks the latent cache).
-        encoder_weights: the encoder weights path the model uses (checked against the cache identity).
-        image_size: encoder input resolution override, as given to the model (None: the entry's default).
+        encoder: frozen visual encoder registry name (cached mode: selects and checks the latent cache); follows
+            the model.
+        encoder_weights: the encoder weights the model uses (the cache identity is compared by their content
+            hash); follows the model.
+        image_size: encoder input resolution override (None: the entry's default); follows the model.
         precision: latent cache precision (``bf16``, ``fp16`` or ``fp8``).
-        text_encoder: text encoder registry name (selects ``<root>/text/<name>``).
+        text_encoder: text encoder registry name (selects ``<root>/text/<name>``); follows the model.
         clip_offsets: frame offsets of a clip relative to the decision step.
         context_frames: observed leading clip frames (2 = one context tubelet).
-        chunk: action-chunk length (ignored without actions).
-        views: camera views in model order (None: every stored view, in stored order).
-        batch_size: samples per batch and rank.
+        chunk: action-chunk length (ignored without actions); follows the model.
+        views: camera views in model order (None: every stored view, in stored order); follows the model.
+        batch_size: samples per batch and device.
+        global_batch_size: samples per optimizer step over all devices (paper: LIBERO 128, GR1 256, real 64,
+            DROID 192); the trainer accumulates ``global_batch_size / (world size x batch_size)`` batches, and a
+            value that is no multiple of world size x batch_size is refused at setup.  None: no accumulation.
         num_workers: dataloader workers per rank.
         shuffle_buffer: samples held in the shuffle buffer.
-        seed: seeds shard sampling, shuffling, instruction choice and augmentation.
+        seed: seeds shard sampling, shuffling, instruction choice and augmentation (None: the run's
+            ``seed_everything``).
         samples_per_epoch: resampled epochs of this many samples (over all ranks); None: finite epochs.
         val_fraction: fraction of episodes (by a hash of the id) held out for validation.
         val_root: a separate validation dataset root (overrides ``val_fraction``).
@@ -93,9 +107,10 @@ class WAMDataModule(L.LightningDataModule):
         chunk: int = 32,
         views: list[str] | None = None,
         batch_size: int = 16,
+        global_batch_size: int | None = None,
         num_workers: int = 4,
         shuffle_buffer: int = 256,
-        seed: int = 7,
+        seed: int | None = None,
         samples_per_epoch: int | None = None,
         val_fraction: float = 0.0,
         val_root: str | None = None,
@@ -126,12 +141,12 @@ class WAMDataModule(L.LightningDataModule):
             tuple(clip_offsets), context_frames, chunk if with_actions else 0, decision_stride, action_stride
         )
         self._views = list(views) if views else None
-        self.batch_size, self.num_workers, self.shuffle_buffer, self.seed = (
-            batch_size,
-            num_workers,
-            shuffle_buffer,
-            seed,
-        )
+        if batch_size < 1 or (global_batch_size is not None and global_batch_size < 1):
+            raise ValueError(f"data.init_args.batch_size {batch_size} / global_batch_size {global_batch_size}: "
+                             "expected positive sample counts")
+        self.batch_size, self.global_batch_size = batch_size, global_batch_size
+        self.num_workers, self.shuffle_buffer, self.seed = num_workers, shuffle_buffer, K.run_seed(seed)
+        self.batch_plan: dict | None = None
         self.samples_per_epoch, self.val_fraction = samples_per_epoch, val_fraction
         self.normalization, self.augment, self.skip_corrupt_shards = normalization, augment, skip_corrupt_shards
         self.with_actions = with_actions
@@ -139,7 +154,7 @@ class WAMDataModule(L.LightningDataModule):
     # -- dataset facts (lazy: read on first use, also by LightningCLI links) -------------------------
     @cached_property
     def manifest(self) -> dict:
-        return load_manifest(self.root)
+        return dataset_manifest(self.root, "data.init_args.root")
 
     @cached_property
     def stats(self) -> dict:
@@ -158,7 +173,8 @@ class WAMDataModule(L.LightningDataModule):
         views = self._views or stored
         missing = [v for v in views if v not in stored]
         if missing:
-            raise ValueError(f"{self.root}: views {missing} not stored (stored views: {stored})")
+            raise ValueError(f"model.init_args.views {views}: views {missing} not stored in {self.root} (stored views: "
+                             f"{stored}): set --model.init_args.views to stored names, in model order")
         return views
 
     @cached_property
@@ -182,14 +198,29 @@ class WAMDataModule(L.LightningDataModule):
     def action_dim(self) -> int:
         return int(self.manifest["keys"]["actions"]["shape"][-1])
 
+    # -- setup-time checks ------------------------------------------------------------------------
+    def setup(self, stage: str | None = None) -> None:
+        """Check the dataset (manifest first, then views, stats and prompt embeddings) and plan the global batch."""
+        _ = self.manifest, self.views, self.normalizer, self.text_cache
+        if self.val_root is not None:
+            dataset_manifest(self.val_root, "data.init_args.val_root")
+        trainer = getattr(self, "trainer", None)
+        if trainer is not None and stage in (None, "fit"):
+            self.batch_plan = plan_global_batch(self.global_batch_size, self.batch_size, trainer)
+
     # -- latent cache ----------------------------------------------------------------------------
     def expected_encoder_identity(self) -> dict:
+        from vjepa_wam.encoders.checkpoints import weights_digest
         from vjepa_wam.encoders.registry import encoder_entry
 
         contract = encoder_entry(self.encoder).contract
         if self.image_size is not None:
             contract = dataclasses.replace(contract, resolution=int(self.image_size))
-        return {"name": self.encoder, "weights": self.encoder_weights, "key": contract.key()}
+        try:
+            digest = weights_digest(self.encoder_weights)
+        except FileNotFoundError as err:
+            raise FileNotFoundError(f"model.init_args.encoder_weights: {err}") from err
+        return {"name": self.encoder, "weights": self.encoder_weights, "weights_sha256": digest, "key": contract.key()}
 
     def latent_directory(self, root: Path | None = None) -> Path:
         """The cache this datamodule reads, after checking encoder identity and sample geometry."""
@@ -198,42 +229,54 @@ class WAMDataModule(L.LightningDataModule):
         directory = lc.latent_dir(root, self.encoder, expected["key"], self.precision)
         if not (directory / "manifest.json").is_file():
             others = sorted(p.parent for p in (root / "latents").glob(f"*-{self.precision}/manifest.json"))
-            found = {str(p): lc.load_latent_manifest(p)["encoder"] for p in others}
+            found = {p.name: lc.load_latent_manifest(p)["encoder"]["name"] for p in others}
+            build = f"`vjepa-wam-prep latents --root {root} --encoder {self.encoder}`"
             if found:
+                size = "" if self.image_size is None else f" at image_size {self.image_size}"
                 raise ValueError(
-                    f"no latent cache for encoder {expected} at {directory}; caches found were built by {found}"
+                    f"model.init_args.encoder {self.encoder!r}{size}: no latent cache at "
+                    f"{directory}; caches found were built by {found}: set --model.init_args.encoder to a cached "
+                    f"encoder, or build this one with {build}"
                 )
-            raise FileNotFoundError(
-                f"{directory} not found: run `vjepa-wam-prep latents --root {root} --encoder {self.encoder}`"
-            )
+            raise FileNotFoundError(f"{directory} not found: build the latent cache with {build}")
         manifest = lc.load_latent_manifest(directory)
         lc.check_encoder_identity(manifest, directory, expected)
         self._check_geometry(manifest, directory)
         return directory
 
     def _check_geometry(self, manifest: dict, directory: Path) -> None:
-        cached = manifest["spec"]
+        """One line per sample-geometry field the cache cannot serve, each naming the config field and the fix."""
+        cached, spec = manifest["spec"], self.spec
+        rebuild = f"rebuild it with `vjepa-wam-prep latents --root {self.root} --encoder {self.encoder} ..."
         problems = []
-        if (
-            tuple(cached["clip_offsets"]) != self.spec.clip_offsets
-            or cached["context_frames"] != self.spec.context_frames
-        ):
+        if list(cached["clip_offsets"]) != list(spec.clip_offsets) or cached["context_frames"] != spec.context_frames:
             problems.append(
-                f"clip offsets/context {cached['clip_offsets']}/{cached['context_frames']} vs "
-                f"{list(self.spec.clip_offsets)}/{self.spec.context_frames}"
+                f"data.init_args.clip_offsets/context_frames {list(spec.clip_offsets)}/{spec.context_frames}: the cache "
+                f"holds {cached['clip_offsets']}/{cached['context_frames']}; set those, or {rebuild} --clip-offsets`"
             )
-        if self.spec.decision_stride % cached["decision_stride"]:
+        if spec.decision_stride % cached["decision_stride"]:
             problems.append(
-                f"decision_stride {self.spec.decision_stride} is not a multiple of the cached {cached['decision_stride']}"
+                f"data.init_args.decision_stride {spec.decision_stride} is not a multiple of the cached "
+                f"{cached['decision_stride']}: set a multiple, or {rebuild} --stride`"
             )
-        if self.spec.chunk > cached["chunk"] or self.spec.action_stride != cached["action_stride"]:
+        if spec.chunk > cached["chunk"]:
             problems.append(
-                f"chunk/action_stride {self.spec.chunk}/{self.spec.action_stride} vs cached {cached['chunk']}/{cached['action_stride']}"
+                f"model.init_args.chunk {spec.chunk} is longer than the cached chunk {cached['chunk']}: set "
+                f"--model.init_args.chunk {cached['chunk']}, or {rebuild} --chunk {spec.chunk}`"
+            )
+        if spec.chunk and spec.action_stride != cached["action_stride"]:
+            problems.append(
+                f"data.init_args.action_stride {spec.action_stride}: the cache holds {cached['action_stride']}; set "
+                f"that, or {rebuild} --action-stride {spec.action_stride}`"
             )
         if manifest["views"] != self.views:
-            problems.append(f"views {manifest['views']} vs {self.views}")
+            problems.append(
+                f"model.init_args.views {self.views}: the cache holds the views in the order {manifest['views']}; "
+                f"set --model.init_args.views {json.dumps(manifest['views'])}, or {rebuild} --views "
+                f"{' '.join(self.views)}`"
+            )
         if problems:
-            raise ValueError(f"latent cache {directory} does not match the datamodule: " + "; ".join(problems))
+            raise ValueError("\n".join(f"latent cache {directory}: {p}" for p in problems))  # one line each
 
     # -- streams -----------------------------------------------------------------------------------
     def _rank_world(self) -> tuple[int, int]:
@@ -320,6 +363,48 @@ class WAMDataModule(L.LightningDataModule):
         if self.val_root is None and self.val_fraction == 0:
             return []
         return self.dataloader("val")
+
+
+def dataset_manifest(root: Path, field: str) -> dict:
+    """The episode manifest of a dataset root; a missing one says which field to fix and what to run."""
+    if not (root / "manifest.json").is_file():
+        where = "does not exist" if not root.exists() else "holds no manifest.json"
+        raise FileNotFoundError(
+            f"{field} {root} {where}: convert a dataset into it first (`vjepa-wam-prep libero-hdf5 --src DIR --out "
+            f"{root}` or `vjepa-wam-prep lerobot --src DIR --out {root}`), then `vjepa-wam-prep stats --root {root}` "
+            f"and `vjepa-wam-prep text --root {root}`, or point {field} at a converted dataset"
+        )
+    return load_manifest(root)
+
+
+def plan_global_batch(global_batch_size: int | None, batch_size: int, trainer) -> dict:
+    """Set ``trainer.accumulate_grad_batches`` so that world size x batch_size x accumulation = the global batch."""
+    world = int(trainer.world_size)
+    per_step = world * batch_size
+    configured = int(trainer.accumulate_grad_batches)
+    if global_batch_size is None:
+        plan = {"global_batch_size": per_step * configured, "accumulate_grad_batches": configured}
+    else:
+        fits = [b for b in range(1, global_batch_size // world + 1) if global_batch_size % (world * b) == 0]
+        if global_batch_size % per_step:
+            hint = f"a batch_size in {fits}" if fits else f"a device count that divides {global_batch_size}"
+            raise ValueError(
+                f"data.init_args.global_batch_size {global_batch_size} cannot be met with {world} device(s) x "
+                f"data.init_args.batch_size {batch_size} = {per_step} samples per step: choose {hint}"
+            )
+        accumulate = global_batch_size // per_step
+        if configured not in (1, accumulate):
+            raise ValueError(
+                f"trainer.accumulate_grad_batches {configured} contradicts data.init_args.global_batch_size "
+                f"{global_batch_size} ({world} x {batch_size} x {accumulate}): drop trainer.accumulate_grad_batches"
+            )
+        trainer.accumulate_grad_batches = accumulate
+        plan = {"global_batch_size": global_batch_size, "accumulate_grad_batches": accumulate}
+    plan |= {"world_size": world, "batch_size": batch_size}
+    plan["message"] = (f"global batch {plan['global_batch_size']} = {world} device(s) x {batch_size} per device x "
+                       f"{plan['accumulate_grad_batches']} accumulated batch(es)")
+    rank_zero_info(plan["message"])
+    return plan
 
 
 class JointDataModule(WAMDataModule):

@@ -122,13 +122,15 @@ def load_latent_manifest(directory: str | Path) -> dict:
 
 
 def check_encoder_identity(manifest: dict, directory: str | Path, expected: dict) -> None:
-    """Raise naming both identities when the cache was built by another encoder (name, weights or contract)."""
+    """Raise naming both identities when the cache was built by another encoder: its name, its preprocessing contract
+    or the content (sha256) of its weights; the weights' path is shown but not compared (a moved file is the same)."""
     found = manifest["encoder"]
-    keys = ("name", "weights", "key")
-    if any(found.get(k) != expected.get(k) for k in keys):
+    compared, shown = ("name", "weights_sha256", "key"), ("name", "weights", "weights_sha256", "key")
+    if any(found.get(k) != expected.get(k) for k in compared):
         raise ValueError(
-            f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in keys}) }, but the model uses "
-            f"{ ({k: expected.get(k) for k in keys}) }: rebuild it with `vjepa-wam-prep latents` or change `encoder`"
+            f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in shown}) }, but the model uses "
+            f"{ ({k: expected.get(k) for k in shown}) }: rebuild it with `vjepa-wam-prep latents --encoder "
+            f"{expected.get('name')} --weights ...`, or set model.init_args.encoder / encoder_weights to the cached ones"
         )
 
 

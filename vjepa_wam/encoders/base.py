@@ -26,6 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from vjepa_wam.encoders.checkpoints import weights_digest
+
 
 @dataclass(frozen=True)
 class PreprocessContract:
@@ -99,8 +101,9 @@ class FrozenEncoder(nn.Module, abc.ABC):
         return super().train(False)
 
     def identity(self) -> dict:
-        """What checkpoints and latent manifests record: enough to rebuild and to compare."""
-        return {"name": self.name, "weights": self.weights, "contract": asdict(self.contract), "key": self.contract.key()}
+        """What checkpoints and latent manifests record: enough to rebuild and to compare (weights by content)."""
+        return {"name": self.name, "weights": self.weights, "weights_sha256": weights_digest(self.weights),
+                "contract": asdict(self.contract), "key": self.contract.key()}
 
     # -- shared preprocessing and the two calls ----------------------------------------------------
     def preprocess(self, video_BVTCHW: torch.Tensor) -> torch.Tensor:

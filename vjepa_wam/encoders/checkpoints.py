@@ -9,6 +9,7 @@ projector); those are declared per family as skipped prefixes, never guessed.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterable, Mapping
@@ -168,3 +169,35 @@ def atomic_save(obj: object, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _file_digest(path: Path) -> str:
+    stat = path.stat()
+    memo = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if memo not in _DIGESTS:
+        h = hashlib.sha256()
+        with open(path, "rb") as fh:
+            while block := fh.read(1 << 23):
+                h.update(block)
+        _DIGESTS[memo] = h.hexdigest()
+    return _DIGESTS[memo]
+
+
+def weights_digest(weights: str | None) -> str | None:
+    """sha256 of the weights' content (a file; a directory: its files' names and digests), None without weights.
+
+    What a latent cache and a checkpoint compare, so that a moved or renamed file is the same encoder and a replaced
+    file at the same path is not.  Memoized per (path, size, mtime) within a process.
+    """
+    if weights is None:
+        return None
+    path = resolve_weights(weights)
+    if path.is_file():
+        return _file_digest(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(f"{f.relative_to(path).as_posix()}\0{_file_digest(f)}\n".encode())
+    return h.hexdigest()

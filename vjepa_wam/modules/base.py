@@ -6,8 +6,11 @@
   cosine decay to 0 over ``trainer.estimated_stepping_batches``.
 * Flow noise and time are drawn from a generator seeded by (seed, global step), so an interrupted and resumed
   run reproduces the losses of an uninterrupted one.
-* Checkpoints carry, under ``"vjepa_wam"``: the stage, encoder and text-encoder identity, normalization stats
-  and the view names (``on_save_checkpoint``).
+* Checkpoints carry, under ``"vjepa_wam"``: the stage, encoder (with the sha256 of its weights) and text-encoder
+  identity, normalization stats and the view names (``on_save_checkpoint``).
+* ``setup`` runs before any step: it strict-loads the encoder weights (both latent modes) and compares the model
+  with its datamodule and latent cache (encoder, text encoder, views and their order, tubelets, state / action
+  widths, chunk, latent shapes), raising one line per problem that names the config field and the fix.
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
@@ -27,6 +30,19 @@ from vjepa_wam import constants as K
 from vjepa_wam.models.predictor import PredictorConfig, TokenGeometry
 
 CKPT_KEY = "vjepa_wam"
+DEFAULT_VIEWS = ("agentview", "wrist")
+
+
+def model_views(views: list[str] | None) -> list[str]:
+    """The model's camera order (None: LIBERO's agent view + wrist); the data section follows it."""
+    return list(views) if views else list(DEFAULT_VIEWS)
+
+
+def cached_latent_shapes(directory) -> dict[str, list[int]]:
+    """Per-sample latent shapes recorded in a latent cache's manifest (``{"context": [N, D], "target": [N, D]}``)."""
+    from vjepa_wam.data.latent_cache import load_latent_manifest
+
+    return load_latent_manifest(directory).get("shapes") or {}
 
 
 def default_optimizer(params) -> torch.optim.Optimizer:
@@ -52,7 +68,8 @@ class StageModule(L.LightningModule):
         image_size: encoder input resolution override (e.g. 256 for DROID); None = the entry's default.
         text_encoder: frozen text encoder registry name.
         text_encoder_path: local path (or hub id) of the text encoder weights.
-        views: camera names in model order (view embeddings are matched by these names on transfer).
+        views: camera names in model order (view embeddings are matched by these names on transfer); None:
+            LIBERO's ``["agentview", "wrist"]``.
         context_tubelets: observed tubelets per view.
         future_tubelets: predicted tubelets per view.
         state_dim: proprioceptive state dims.
@@ -60,7 +77,7 @@ class StageModule(L.LightningModule):
         optimizer: optimizer factory (AdamW lr 1e-4, betas (0.9, 0.95), weight decay 0.01 by default).
         warmup_fraction: fraction of the scheduled steps spent in linear warm-up.
         warmup_steps: absolute warm-up steps; overrides ``warmup_fraction`` when set (DROID: 5000).
-        seed: seeds the per-step flow noise and time (deterministic resume).
+        seed: seeds the per-step flow noise and time (deterministic resume); None: the run's ``seed_everything``.
         latent_map_every_n_steps: cadence of the PCA latent-map images in TensorBoard (0 = off).
         lr_multipliers: per-module learning-rate factors, keyed by parameter-name prefix (``{"model.expert": 2.0}``:
             the action expert at twice the optimizer's rate); the longest matching prefix wins.
@@ -83,7 +100,7 @@ class StageModule(L.LightningModule):
         optimizer: OptimizerCallable = default_optimizer,
         warmup_fraction: float = 0.05,
         warmup_steps: int | None = None,
-        seed: int = 7,
+        seed: int | None = None,
         latent_map_every_n_steps: int = 500,
         lr_multipliers: dict[str, float] | None = None,
     ) -> None:
@@ -92,7 +109,8 @@ class StageModule(L.LightningModule):
         from vjepa_wam.encoders import encoder_entry
         from vjepa_wam.text import text_encoder_dim
 
-        self.views = list(views or ["agentview", "wrist"])
+        self.hparams.seed = K.run_seed(seed)  # resolved once, so a resumed run draws the same noise
+        self.views = model_views(views)
         contract = encoder_entry(encoder).contract
         self.encoder_contract = contract if image_size is None else dataclasses.replace(contract, resolution=image_size)
         self.text_dim = text_encoder_dim(text_encoder)
@@ -107,17 +125,85 @@ class StageModule(L.LightningModule):
         self.normalizer_state: dict | None = None
         self.__dict__["_frozen_encoder"] = None  # outside the module tree: never checkpointed
 
-    # -- frozen encoder (online-latent mode only) --------------------------------------------------
-    @property
-    def frozen_encoder(self):
+    # -- frozen encoder (run in online-latent mode and in rollouts) -----------------------------------
+    def load_frozen_encoder(self):
+        """Build the frozen encoder on the CPU, strictly loading ``encoder_weights``; a bad file names the field."""
         if self.__dict__["_frozen_encoder"] is None:
             from vjepa_wam.encoders import build_encoder
 
             hp = self.hparams
             overrides = {} if hp.image_size is None else {"resolution": hp.image_size}
-            self.__dict__["_frozen_encoder"] = build_encoder(hp.encoder, weights=hp.encoder_weights, **overrides)
-        enc = self.__dict__["_frozen_encoder"]
-        return enc.to(self.device)
+            try:
+                self.__dict__["_frozen_encoder"] = build_encoder(hp.encoder, weights=hp.encoder_weights, **overrides)
+            except (ValueError, FileNotFoundError) as err:
+                if hp.encoder_weights is None:
+                    raise
+                raise type(err)(f"model.init_args.encoder_weights {hp.encoder_weights} ({hp.encoder}): {err}") from err
+        return self.__dict__["_frozen_encoder"]
+
+    @property
+    def frozen_encoder(self):
+        return self.load_frozen_encoder().to(self.device)
+
+    # -- setup-time checks ------------------------------------------------------------------------
+    def setup(self, stage: str) -> None:
+        """Before any step: strict-load the encoder weights, then compare the model with its datamodule."""
+        if self.hparams.encoder_weights is not None:
+            self.load_frozen_encoder()
+        from vjepa_wam.data.datamodules import WAMDataModule
+
+        dm = getattr(self.trainer, "datamodule", None)
+        if isinstance(dm, WAMDataModule):
+            problems = self.check_data(dm)
+            if problems:
+                raise ValueError("\n".join(problems))  # one line per problem
+
+    def check_data(self, dm) -> list[str]:
+        """Problems between this model and a :class:`~vjepa_wam.data.datamodules.WAMDataModule`, one line each."""
+        hp = self.hparams
+        problems = [
+            f"data.init_args.{name} {theirs!r} differs from model.init_args.{name} {ours!r}: the data section "
+            f"follows the model section (drop data.init_args.{name})"
+            for name, ours, theirs in (("encoder", hp.encoder, dm.encoder), ("image_size", hp.image_size, dm.image_size),
+                                       ("encoder_weights", hp.encoder_weights, dm.encoder_weights),
+                                       ("text_encoder", hp.text_encoder, dm.text_encoder))
+            if ours != theirs
+        ]
+        if problems:
+            return problems
+        if dm.views != self.views:
+            problems.append(f"model.init_args.views {self.views} but the data yields {dm.views}: rollouts would feed "
+                            f"each camera into another's slot; set data.init_args.views {self.views} (or drop it)")
+        g = self.geometry
+        for name, ours, theirs in (("context_tubelets", g.context_tubelets, dm.spec.context_tubelets),
+                                   ("future_tubelets", g.future_tubelets, dm.spec.future_tubelets)):
+            if ours != theirs:
+                problems.append(f"model.init_args.{name} {ours} but data.init_args.clip_offsets "
+                                f"{list(dm.spec.clip_offsets)} (context_frames {dm.spec.context_frames}) give {theirs}: "
+                                f"set --model.init_args.{name} {theirs}")
+        if dm.state_dim != hp.state_dim:
+            problems.append(f"model.init_args.state_dim {hp.state_dim} but the dataset's state is {dm.state_dim}-d "
+                            f"({dm.root}/manifest.json): set --model.init_args.state_dim {dm.state_dim}")
+        if dm.text_dim != self.text_dim:
+            problems.append(f"model.init_args.text_encoder {hp.text_encoder!r} is {self.text_dim}-d but the prompt "
+                            f"cache holds {dm.text_dim}-d tokens: re-run `vjepa-wam-prep text --root {dm.root} "
+                            f"--text-encoder {hp.text_encoder}`")
+        if dm.latents == "cached" and not problems:
+            problems += self._check_latent_shapes(dm)
+        return problems
+
+    def _check_latent_shapes(self, dm) -> list[str]:
+        directory = dm.latent_directory()  # identity (by weights content) and sample geometry, or a clear error
+        shapes = cached_latent_shapes(directory)
+        g, dim = self.geometry, self.encoder_contract.dim
+        expected = {"context": [g.context_tokens, dim], "target": [g.future_tokens, dim]}
+        return [
+            f"latent cache {directory} holds {key} latents {list(shapes[key])} but model.init_args.encoder "
+            f"{self.hparams.encoder!r} (image_size {self.hparams.image_size}, views {self.views}) gives {want}: "
+            f"rebuild the cache with `vjepa-wam-prep latents --root {dm.root} --encoder {self.hparams.encoder}`"
+            for key, want in expected.items()
+            if key in shapes and list(shapes[key]) != want
+        ]
 
     def latents(self, batch: dict) -> dict:
         """Fill CONTEXT_LATENTS / TARGET_LATENTS from VIDEO when the batch is online-mode."""
@@ -198,14 +284,17 @@ class StageModule(L.LightningModule):
     # -- checkpoints ----------------------------------------------------------------------------
     def identity(self) -> dict[str, Any]:
         from vjepa_wam.encoders import encoder_entry
+        from vjepa_wam.encoders.checkpoints import weights_digest
 
         hp = self.hparams
         return {
             "stage": self.stage,
-            "encoder": {"name": hp.encoder, "weights": hp.encoder_weights, "image_size": hp.image_size,
+            "encoder": {"name": hp.encoder, "weights": hp.encoder_weights,
+                        "weights_sha256": weights_digest(hp.encoder_weights), "image_size": hp.image_size,
                         "contract_key": self.encoder_contract.key(), "family": encoder_entry(hp.encoder).family},
             "text_encoder": {"name": hp.text_encoder, "path": hp.text_encoder_path},
             "views": self.views,
+            "state_dim": hp.state_dim,
         }
 
     def on_fit_start(self) -> None:
@@ -213,6 +302,9 @@ class StageModule(L.LightningModule):
         normalizer = getattr(dm, "normalizer", None)
         if normalizer is not None:
             self.normalizer_state = normalizer.state_dict()
+        plan = getattr(dm, "batch_plan", None)
+        if plan and self.logger is not None and hasattr(self.logger.experiment, "add_text"):
+            self.logger.experiment.add_text("batch", plan["message"], global_step=self.global_step)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[CKPT_KEY] = {**self.identity(), "normalizer": self.normalizer_state}

@@ -3,9 +3,17 @@
 Controls of paper Table 7 are config switches: ``predictor.future_queries: false`` (context-only) and
 ``lambda_future: 0`` (no future loss).  ``init_predictor_from`` (or ``--ckpt_path`` with a predictor-pretraining
 checkpoint, see ``vjepa_wam/cli.py``) transfers a pretrained predictor with a fresh action expert.
+
+Transfer across embodiments (paper: the DROID-pretrained predictor, 8-d state and two views, initializes the
+RoboCasa-GR1 run, 29-d state and one view, and the real-robot run, 16-d state and four views): the predictor tensors
+whose shape follows the robot (:data:`EMBODIMENT_TENSORS`: the state projection and the view embeddings) keep this
+run's fresh initialization where the shapes differ, or always with ``reinit_embodiment``; view embeddings are matched
+by camera name (``view_map``).  The transfer report lists what was copied and what was re-initialized.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from lightning.pytorch.utilities import rank_zero_info
@@ -14,6 +22,12 @@ from vjepa_wam import constants as K
 from vjepa_wam.models.action_expert import ActionExpertConfig
 from vjepa_wam.models.wam import WorldActionModel
 from vjepa_wam.modules.base import CKPT_KEY, StageModule
+
+#: predictor state-dict prefixes whose shape (or meaning) follows the embodiment: the state projection of the
+#: condition sequence (LayerNorm + Linear over the state dims) and the per-camera view embeddings.
+STATE_TENSORS = "condition.state."
+VIEW_TENSOR = "view_embed"
+EMBODIMENT_TENSORS = (STATE_TENSORS, VIEW_TENSOR)
 
 
 class WorldActionTraining(StageModule):
@@ -28,6 +42,9 @@ class WorldActionTraining(StageModule):
         init_predictor_from: predictor-pretraining checkpoint whose predictor initializes this run.
         view_map: this run's camera name -> the pretraining run's camera name, for view embeddings on transfer
             (unmatched views keep their fresh initialization).
+        reinit_embodiment: on transfer, re-initialize the state projection and the view embeddings of the views not
+            named in ``view_map`` even where the shapes match (another robot whose state has the same width but
+            other meanings); shapes that differ are always re-initialized.
         blind: zero every visual latent (the blind control of ``make demo-blind``).
         **kwargs: :class:`StageModule` arguments.
     """
@@ -43,9 +60,15 @@ class WorldActionTraining(StageModule):
         euler_steps: int = 10,
         init_predictor_from: str | None = None,
         view_map: dict[str, str] | None = None,
+        reinit_embodiment: bool = False,
         blind: bool = False,
         **kwargs,
     ) -> None:
+        if not (isinstance(lambda_future, (int, float)) and math.isfinite(lambda_future) and lambda_future >= 0):
+            raise ValueError(f"model.init_args.lambda_future {lambda_future}: a loss weight must be finite and >= 0 "
+                             "(1 in the paper, 0 turns the future loss off)")
+        if chunk < 1 or action_dim < 1:
+            raise ValueError(f"model.init_args.chunk {chunk} / action_dim {action_dim}: expected positive sizes")
         super().__init__(**kwargs)
         self.model = WorldActionModel(
             self.encoder_contract.dim, self.text_dim, self.hparams.state_dim, action_dim, chunk,
@@ -64,39 +87,66 @@ class WorldActionTraining(StageModule):
         if meta["encoder"]["name"] != self.hparams.encoder:
             raise ValueError(
                 f"{path}: predictor was pretrained on encoder {meta['encoder']['name']!r}, this run uses "
-                f"{self.hparams.encoder!r}: the latent spaces differ"
+                f"model.init_args.encoder {self.hparams.encoder!r}: the latent spaces differ"
             )
         src = {k.removeprefix("predictor."): v for k, v in ckpt["state_dict"].items() if k.startswith("predictor.")}
         dst = self.model.predictor.state_dict()
-        view_map = self.hparams.view_map or {}
-        src_views = meta.get("views") or []
-        view_rows, fresh_views = [], []
-        for i, name in enumerate(self.views):
-            source = view_map.get(name, name)
-            if source in src_views:
-                view_rows.append((i, src_views.index(source)))
-            else:
-                fresh_views.append(name)
-        mismatched = [k for k in src if k != "view_embed" and k in dst and src[k].shape != dst[k].shape]
+        embodiment = [k for k in dst if k.startswith(EMBODIMENT_TENSORS)]
+        mismatched = [k for k in src if k in dst and k not in embodiment and src[k].shape != dst[k].shape]
         missing = [k for k in dst if k not in src]
         if mismatched or missing:
-            raise ValueError(f"{path}: predictor does not fit this model: mismatched shapes {mismatched}, missing {missing}")
-        new_state = {k: src[k] for k in dst if k != "view_embed"}
-        view_embed = dst["view_embed"].clone()
+            raise ValueError(f"{path}: predictor does not fit this model (model.init_args.predictor / encoder / "
+                             f"text_encoder differ from the pretraining run's): mismatched shapes {mismatched}, "
+                             f"missing {missing}")
+        state_keys = [k for k in dst if k.startswith(STATE_TENSORS)]
+        fresh_state = self.hparams.reinit_embodiment or any(src[k].shape != dst[k].shape for k in state_keys)
+        new_state = {k: (dst[k] if k in state_keys and fresh_state else src[k]) for k in dst if k != VIEW_TENSOR}
+        view_rows, fresh_views = self._match_views(meta.get("views") or [])
+        view_embed = dst[VIEW_TENSOR].clone()
         for i, j in view_rows:
-            view_embed[i] = src["view_embed"][j]
-        new_state["view_embed"] = view_embed
+            view_embed[i] = src[VIEW_TENSOR][j]
+        new_state[VIEW_TENSOR] = view_embed
         self.model.predictor.load_state_dict(new_state, strict=True)
+        src_views = meta.get("views") or []
         report = {
-            "transferred": sorted(k for k in new_state if k != "view_embed"),
+            "transferred": sorted(k for k in new_state if k != VIEW_TENSOR and not (k in state_keys and fresh_state)),
+            "reinitialized": (state_keys if fresh_state else []) + [f"{VIEW_TENSOR}[{v}]" for v in fresh_views],
             "views": [f"{self.views[i]}<-{src_views[j]}" for i, j in view_rows],
             "fresh_views": fresh_views,
         }
+        state_note = (f"state projection re-initialized ({meta.get('state_dim', '?')}-d -> {self.hparams.state_dim}-d)"
+                      if fresh_state else "state projection transferred")
         msg = (f"initialized predictor from {path}: {len(report['transferred'])} tensors, views {report['views']}, "
-               f"fresh views {fresh_views}; action expert freshly initialized")
+               f"fresh views {fresh_views}, {state_note}; re-initialized {report['reinitialized']}; "
+               "action expert freshly initialized")
         rank_zero_info(msg)
         self.transfer_report = {**report, "message": msg}
         return report
+
+    def _match_views(self, src_views: list[str]) -> tuple[list[tuple[int, int]], list[str]]:
+        """(this row, source row) per transferred view embedding, and the views left at their fresh init."""
+        view_map = self.hparams.view_map or {}
+        rows, fresh = [], []
+        for i, name in enumerate(self.views):
+            named = name in view_map
+            source = view_map.get(name, name)
+            if source in src_views and (named or not self.hparams.reinit_embodiment):
+                rows.append((i, src_views.index(source)))
+            else:
+                fresh.append(name)
+        return rows, fresh
+
+    def check_data(self, dm) -> list[str]:
+        problems = super().check_data(dm)
+        chunk = self.model.expert.chunk
+        if dm.spec.chunk != chunk:
+            problems.append(f"model.init_args.chunk {chunk} but data.init_args.chunk {dm.spec.chunk}: the data section "
+                            "follows the model's chunk (drop data.init_args.chunk)")
+        if dm.action_dim != self.hparams.action_dim:
+            problems.append(f"model.init_args.action_dim {self.hparams.action_dim} but the dataset's actions are "
+                            f"{dm.action_dim}-d ({dm.root}/manifest.json): set --model.init_args.action_dim "
+                            f"{dm.action_dim}")
+        return problems
 
     def on_fit_start(self) -> None:
         super().on_fit_start()

@@ -1,0 +1,141 @@
+"""Bad inputs are refused at setup, before the first step, each by one line naming the config field and the fix."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from tests.modules.test_training import run_fit
+
+JOINT = "configs/tiny/joint.yaml"
+PRETRAIN = "configs/tiny/pretrain.yaml"
+PLAIN_DATA = ("--data", "vjepa_wam.data.datamodules.JointDataModule")  # no self-building dataset
+
+
+def refused(exc: type[Exception], pattern: str, config: str, root: Path, runs: Path, *extra: str) -> str:
+    """Run the CLI, expect ``exc`` matching ``pattern`` raised before any training step; returns the message."""
+    with pytest.raises(exc, match=pattern) as info:
+        run_fit(config, root, runs, *extra)
+    frames = [entry.name for entry in info.traceback]
+    assert "training_step" not in frames and "_step" not in frames, frames
+    assert not list(runs.glob("*/version_*/checkpoints/*.ckpt"))
+    return str(info.value)
+
+
+@pytest.fixture
+def root(tiny_root, tmp_path):
+    """A private copy of the prepared tiny dataset (tests here add caches to it)."""
+    shutil.copytree(tiny_root, tmp_path / "data" / "root")
+    return tmp_path / "data" / "root"
+
+
+def test_a_negative_loss_weight_is_refused(tiny_root, tmp_path):
+    refused(ValueError, r"model.init_args.lambda_future -1.0: a loss weight must be finite and >= 0", JOINT, tiny_root,
+            tmp_path / "runs", "--model.init_args.lambda_future", "-1")
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), -0.5])
+def test_a_non_finite_loss_weight_is_refused(value):
+    from vjepa_wam.modules import WorldActionTraining
+
+    with pytest.raises(ValueError, match=r"model.init_args.lambda_future .*: a loss weight must be finite and >= 0"):
+        WorldActionTraining(encoder="vjepa2_1_tiny", text_encoder="tiny_text", lambda_future=value)
+
+
+def test_a_model_chunk_longer_than_the_cached_one_names_the_field(tiny_root, tmp_path):
+    msg = refused(ValueError, r"model.init_args.chunk 32 is longer than the cached chunk 16: set "
+                  r"--model.init_args.chunk 16, or rebuild it with `vjepa-wam-prep latents .* --chunk 32`",
+                  JOINT, tiny_root, tmp_path / "runs", "--model.init_args.chunk", "32")
+    assert "action_expert" not in msg
+
+
+def test_a_model_only_encoder_swap_is_followed_by_the_data(root, tmp_path):
+    run = run_fit(JOINT, root, tmp_path / "runs", "--model.init_args.encoder", "vjepa2_tiny",
+                  "--trainer.max_steps", "1")
+    assert run.datamodule.encoder == "vjepa2_tiny" and run.model.hparams.encoder == "vjepa2_tiny"
+    assert run.datamodule.latent_directory().name.startswith("vjepa2_tiny-")  # its own cache, built on first use
+    saved = torch.load(run.trainer.checkpoint_callback.last_model_path, map_location="cpu", weights_only=False)
+    assert saved["vjepa_wam"]["encoder"]["name"] == "vjepa2_tiny"
+
+
+def test_a_model_only_encoder_swap_without_its_cache_is_refused(tiny_root, tmp_path):
+    refused(ValueError, r"model.init_args.encoder 'vjepa2_tiny': no latent cache .*caches found were built by "
+            r"\{'vjepa2_1_tiny-.*': 'vjepa2_1_tiny'\}: set --model.init_args.encoder to a cached encoder, or build",
+            JOINT, tiny_root, tmp_path / "runs", *PLAIN_DATA, "--model.init_args.encoder", "vjepa2_tiny")
+
+
+def test_an_encoder_of_another_width_is_refused_before_any_matmul(tiny_root, tmp_path):
+    msg = refused(ValueError, r"model.init_args.encoder 'dinov2_tiny'", JOINT, tiny_root, tmp_path / "runs",
+                  *PLAIN_DATA, "--model.init_args.encoder", "dinov2_tiny")
+    assert "mat1 and mat2" not in msg
+
+
+def test_a_data_section_value_that_contradicts_the_model_is_refused(tiny_root, tmp_path):
+    refused(ValueError, r"data.init_args.encoder 'vjepa2_tiny' \(the command line\) differs from "
+            r"model.init_args.encoder 'vjepa2_1_tiny': the data section follows the model section",
+            JOINT, tiny_root, tmp_path / "runs", "--data.init_args.encoder", "vjepa2_tiny")
+
+
+def test_model_views_in_another_order_than_the_cache_are_refused(tiny_root, tmp_path):
+    refused(ValueError, r"model.init_args.views \['wrist', 'agentview'\]: the cache holds the views in the order "
+            r"\['agentview', 'wrist'\]", JOINT, tiny_root, tmp_path / "runs", *PLAIN_DATA,
+            "--model.init_args.views", "[wrist, agentview]")
+
+
+def test_online_data_follows_the_model_view_order(tiny_root, tmp_path):
+    run = run_fit(PRETRAIN, tiny_root, tmp_path / "runs", "--model.init_args.views", "[wrist, agentview]",
+                  "--trainer.max_steps", "1")
+    assert run.datamodule.views == run.model.views == ["wrist", "agentview"]
+
+
+@pytest.mark.parametrize("field, value, pattern", [
+    ("state_dim", "9", r"model.init_args.state_dim 9 but the dataset's state is 8-d .*: set .*state_dim 8"),
+    ("action_dim", "6", r"model.init_args.action_dim 6 but the dataset's actions are 7-d .*: set .*action_dim 7"),
+    ("future_tubelets", "3", r"model.init_args.future_tubelets 3 but data.init_args.clip_offsets .* give 4: set .*4"),
+])
+def test_widths_that_differ_from_the_dataset_are_refused(tiny_root, tmp_path, field, value, pattern):
+    refused(ValueError, pattern, JOINT, tiny_root, tmp_path / "runs", f"--model.init_args.{field}", value)
+
+
+def test_a_missing_dataset_root_checks_the_manifest_first(tmp_path):
+    missing = tmp_path / "nowhere" / "libero"
+    msg = refused(FileNotFoundError, r"data.init_args.root .*nowhere/libero does not exist: convert a dataset into it "
+                  r"first \(`vjepa-wam-prep libero-hdf5 --src DIR --out", JOINT, missing, tmp_path / "runs",
+                  *PLAIN_DATA)
+    assert "stats.json" not in msg
+
+
+def _weights(path: Path, seed: int = 0, rename: bool = False) -> Path:
+    from data_prep.synthetic import write_encoder_weights
+
+    return write_encoder_weights(path, "vjepa2_1_tiny", seed=seed, rename_key=rename)
+
+
+def test_renamed_encoder_weights_are_refused_at_setup_online(tiny_root, tmp_path):
+    bad = _weights(tmp_path / "w" / "renamed.pt", rename=True)
+    refused(ValueError, r"model.init_args.encoder_weights .*renamed.pt \(vjepa2_1_tiny\): .*weights do not match",
+            PRETRAIN, tiny_root, tmp_path / "runs", "--model.init_args.encoder_weights", str(bad))
+
+
+def test_latent_cache_identity_is_the_weights_content(root, tmp_path):
+    from data_prep.latents import write_latents
+    from vjepa_wam.data.samples import SampleSpec
+
+    good = _weights(tmp_path / "w" / "enc.pt")
+    write_latents(root, "vjepa2_1_tiny", weights=str(good), device="cpu", spec=SampleSpec(chunk=16, decision_stride=4))
+    moved = tmp_path / "elsewhere" / "same.pt"
+    moved.parent.mkdir()
+    shutil.copy(good, moved)
+    run = run_fit(JOINT, root, tmp_path / "runs", *PLAIN_DATA, "--model.init_args.encoder_weights", str(moved),
+                  "--trainer.max_steps", "1")  # another path, the same bytes: the same encoder
+    saved = torch.load(run.trainer.checkpoint_callback.last_model_path, map_location="cpu", weights_only=False)
+    assert saved["vjepa_wam"]["encoder"]["weights_sha256"] == run.datamodule.expected_encoder_identity()["weights_sha256"]
+    bad = _weights(tmp_path / "w" / "renamed.pt", rename=True)
+    refused(ValueError, r"model.init_args.encoder_weights .*renamed.pt \(vjepa2_1_tiny\): .*weights do not match",
+            JOINT, root, tmp_path / "runs2", *PLAIN_DATA, "--model.init_args.encoder_weights", str(bad))
+    _weights(good, seed=1)  # replaced in place: the same path, other weights
+    refused(ValueError, r"latent cache .* was built by encoder .*'weights_sha256': '[0-9a-f]{64}'.* but the model uses",
+            JOINT, root, tmp_path / "runs3", *PLAIN_DATA, "--model.init_args.encoder_weights", str(good))
