@@ -11,14 +11,14 @@ import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from tests.modules.test_training import REPO, run_fit
-from vjepa_wam.cli import LINKED
-from vjepa_wam.data.datamodules import plan_global_batch
 
 JOINT = "configs/tiny/joint.yaml"
 PAPER_GLOBAL_BATCH = {"libero.yaml": 128, "robocasa_gr1.yaml": 256, "realworld.yaml": 64, "pretrain_droid.yaml": 192}
 
 
 def test_shipped_configs_set_linked_fields_in_the_model_section_only():
+    from vjepa_wam.cli import LINKED
+
     for path in sorted((REPO / "configs").rglob("*.yaml")):
         cfg = yaml.safe_load(path.read_text()) or {}
         data = (cfg.get("data") or {}).get("init_args") or {}
@@ -60,6 +60,8 @@ def test_a_global_batch_that_cannot_be_met_is_refused(tiny_root, tmp_path, extra
 
 @pytest.mark.parametrize("world, accumulate", [(8, 1), (4, 2), (1, 8)])
 def test_the_libero_global_batch_on_any_device_count(world, accumulate):
+    from vjepa_wam.data.datamodules import plan_global_batch
+
     trainer = SimpleNamespace(world_size=world, accumulate_grad_batches=1)
     plan = plan_global_batch(128, 16, trainer)
     assert trainer.accumulate_grad_batches == plan["accumulate_grad_batches"] == accumulate
@@ -67,6 +69,8 @@ def test_the_libero_global_batch_on_any_device_count(world, accumulate):
 
 
 def test_a_device_count_that_cannot_meet_the_global_batch_says_which_batch_sizes_can():
+    from vjepa_wam.data.datamodules import plan_global_batch
+
     with pytest.raises(ValueError, match=r"global_batch_size 128 cannot be met with 3 device\(s\) x "
                                          r"data.init_args.batch_size 16 = 48 samples per step: choose a device count"):
         plan_global_batch(128, 16, SimpleNamespace(world_size=3, accumulate_grad_batches=1))

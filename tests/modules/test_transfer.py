@@ -10,13 +10,13 @@ import torch
 
 from tests.modules.test_training import run_fit
 from vjepa_wam.modules import PredictorPretraining, WorldActionTraining
-from vjepa_wam.modules.world_action_training import STATE_TENSORS
 
 TINY = {"encoder": "vjepa2_1_tiny", "text_encoder": "tiny_text",
         "predictor": {"depth": 2, "dim": 64, "heads": 4, "head_dim": 16, "mlp_ratio": 2.0, "cond_heads": 4}}
 EXPERT = {"depth": 2, "dim": 32, "heads": 4, "head_dim": 16, "cond_heads": 2, "mlp_hidden": 64, "time_embed_dim": 32}
 DROID_VIEWS = ["exterior_1_left", "wrist_left"]
 REAL_VIEWS = ["head", "left_wrist", "right_wrist", "third_person"]
+STATE_TENSORS = "condition.state."  # the state projection of the condition sequence (LayerNorm + Linear)
 
 
 def _as_kwargs(cfg: dict) -> dict:
