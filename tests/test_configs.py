@@ -58,3 +58,15 @@ def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
 
     cfg = yaml.safe_load((REPO / "configs/demo.yaml").read_text())
     assert cfg["model"]["init_args"]["encoder"] == demo.ENCODER and "encoder" not in cfg["data"]["init_args"]
+
+
+def test_shipped_configs_set_linked_fields_in_the_model_section_only():
+    """The data section follows them by argument link: one place per fact."""
+    import yaml
+
+    from vjepa_wam.cli import LINKED
+
+    for path in sorted((REPO / "configs").rglob("*.yaml")):
+        cfg = yaml.safe_load(path.read_text()) or {}
+        data = (cfg.get("data") or {}).get("init_args") or {}
+        assert not set(data) & set(LINKED), f"{path}: {sorted(set(data) & set(LINKED))} belong to the model section"

@@ -16,15 +16,6 @@ JOINT = "configs/tiny/joint.yaml"
 PAPER_GLOBAL_BATCH = {"libero.yaml": 128, "robocasa_gr1.yaml": 256, "realworld.yaml": 64, "pretrain_droid.yaml": 192}
 
 
-def test_shipped_configs_set_linked_fields_in_the_model_section_only():
-    from vjepa_wam.cli import LINKED
-
-    for path in sorted((REPO / "configs").rglob("*.yaml")):
-        cfg = yaml.safe_load(path.read_text()) or {}
-        data = (cfg.get("data") or {}).get("init_args") or {}
-        assert not set(data) & set(LINKED), f"{path}: {sorted(set(data) & set(LINKED))} belong to the model section"
-
-
 def test_seeds_follow_seed_everything_unless_set(tiny_root, tmp_path):
     run = run_fit(JOINT, tiny_root, tmp_path / "a", "--seed_everything", "11", "--trainer.max_steps", "1")
     assert run.model.hparams.seed == 11 and run.datamodule.seed == 11
