@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import torch
 from torch import nn
+
+from vjepa_wam.io import atomic_path, sha256_file
 
 SAFETENSORS_INDEXES = ("model.safetensors.index.json", "diffusion_pytorch_model.safetensors.index.json")
 SAFETENSORS_FILES = ("model.safetensors", "diffusion_pytorch_model.safetensors")
@@ -166,9 +167,8 @@ def is_hf_dir(path: Path, key: str = "model_type") -> bool:
 def atomic_save(obj: object, path: Path) -> None:
     """``torch.save`` through a temporary file and ``os.replace`` so readers never see a partial file."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 _DIGESTS: dict[tuple[str, int, int], str] = {}
@@ -178,11 +178,7 @@ def _file_digest(path: Path) -> str:
     stat = path.stat()
     memo = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
     if memo not in _DIGESTS:
-        h = hashlib.sha256()
-        with open(path, "rb") as fh:
-            while block := fh.read(1 << 23):
-                h.update(block)
-        _DIGESTS[memo] = h.hexdigest()
+        _DIGESTS[memo] = sha256_file(path, chunk=1 << 23)
     return _DIGESTS[memo]
 
 

@@ -5,11 +5,15 @@
 the configured text encoder and, in cached-latent mode, the latent cache of the configured encoder cut with this
 datamodule's own sample geometry (chunk, strides, views).  Each run thus builds what its own config reads, so the
 tiny configs (``configs/tiny/``) train from a fresh clone in any order with nothing downloaded.  Everything after
-that is the real :class:`~vjepa_wam.data.datamodules.WAMDataModule`.
+that is the real :class:`~vjepa_wam.data.datamodules.WAMDataModule`.  It lives with the converter tools it runs:
+``vjepa_wam`` imports nothing of ``data_prep``.
 """
 
 from __future__ import annotations
 
+from data_prep.latents import write_latents
+from data_prep.synthetic import prepare_tiny_libero
+from data_prep.text import write_text_cache
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.datamodules import WAMDataModule
 
@@ -35,18 +39,12 @@ class TinySyntheticDataModule(WAMDataModule):
 
     def prepare_data(self) -> None:
         if not (self.root / "manifest.json").is_file():
-            from data_prep.synthetic import prepare_tiny_libero
-
             prepare_tiny_libero(self.root.parent, encoder=None, text_encoder=self.text_encoder, **self.synthetic)
         if not (lc.text_dir(self.root, self.text_encoder) / "index.json").is_file():
-            from data_prep.text import write_text_cache
-
             write_text_cache(self.root, self.text_encoder, device="cpu")
         if self.latents == "cached":
             key = self.expected_encoder_identity()["key"]
             if not (lc.latent_dir(self.root, self.encoder, key, self.precision) / "manifest.json").is_file():
-                from data_prep.latents import write_latents
-
                 write_latents(
                     self.root, self.encoder, weights=self.encoder_weights, precision=self.precision, device="cpu",
                     spec=self.spec, views=self.views, image_size=self.image_size,
