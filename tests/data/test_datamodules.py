@@ -143,7 +143,7 @@ def test_facts_and_env_root(tiny_root, dm_kwargs, monkeypatch):
 
 
 def test_encoder_and_geometry_mismatch_name_both(dm_kwargs):
-    with pytest.raises(ValueError, match="model.init_args.encoder 'vjepa2_tiny'.*caches found were built by.*vjepa2_1_tiny"):
+    with pytest.raises(ValueError, match="init_args.encoder 'vjepa2_tiny'.*caches found were built by.*vjepa2_1_tiny"):
         JointDataModule(**(dm_kwargs | {"encoder": "vjepa2_tiny"})).train_dataloader()
     with pytest.raises(FileNotFoundError, match="model.init_args.encoder_weights: weights 'ckpt.pt': no such file"):
         JointDataModule(**(dm_kwargs | {"encoder_weights": "ckpt.pt"})).train_dataloader()

@@ -10,13 +10,13 @@ import pytest
 import yaml
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from tests.modules.test_training import REPO, run_fit
-
+REPO = Path(__file__).resolve().parents[2]
 JOINT = "configs/tiny/joint.yaml"
 PAPER_GLOBAL_BATCH = {"libero.yaml": 128, "robocasa_gr1.yaml": 256, "realworld.yaml": 64, "pretrain_droid.yaml": 192}
 
 
-def test_seeds_follow_seed_everything_unless_set(tiny_root, tmp_path):
+@pytest.mark.integration
+def test_seeds_follow_seed_everything_unless_set(run_fit, tiny_root, tmp_path):
     run = run_fit(JOINT, tiny_root, tmp_path / "a", "--seed_everything", "11", "--trainer.max_steps", "1")
     assert run.model.hparams.seed == 11 and run.datamodule.seed == 11
     run = run_fit(JOINT, tiny_root, tmp_path / "b", "--seed_everything", "11", "--model.init_args.seed", "5",
@@ -24,7 +24,8 @@ def test_seeds_follow_seed_everything_unless_set(tiny_root, tmp_path):
     assert run.model.hparams.seed == 5 and run.datamodule.seed == 11
 
 
-def test_global_batch_size_sets_the_accumulation_and_is_logged(tiny_root, tmp_path):
+@pytest.mark.integration
+def test_global_batch_size_sets_the_accumulation_and_is_logged(run_fit, tiny_root, tmp_path):
     run = run_fit(JOINT, tiny_root, tmp_path / "runs", "--data.init_args.global_batch_size", "8",
                   "--trainer.max_steps", "2")
     trainer = run.trainer
@@ -44,7 +45,7 @@ def test_global_batch_size_sets_the_accumulation_and_is_logged(tiny_root, tmp_pa
     (("--data.init_args.global_batch_size", "8", "--trainer.accumulate_grad_batches", "3"),
      r"trainer.accumulate_grad_batches 3 contradicts data.init_args.global_batch_size 8 \(1 x 2 x 4\)"),
 ])
-def test_a_global_batch_that_cannot_be_met_is_refused(tiny_root, tmp_path, extra, pattern):
+def test_a_global_batch_that_cannot_be_met_is_refused(run_fit, tiny_root, tmp_path, extra, pattern):
     with pytest.raises(ValueError, match=pattern):
         run_fit(JOINT, tiny_root, tmp_path / "runs", *extra)
 

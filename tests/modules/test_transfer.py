@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.modules.test_training import run_fit
 from vjepa_wam.modules import PredictorPretraining, WorldActionTraining
 
 TINY = {"encoder": "vjepa2_1_tiny", "text_encoder": "tiny_text",
@@ -109,7 +108,7 @@ def _lerobot_root(tmp: Path, name: str, **spec) -> Path:
 
 
 @pytest.mark.integration
-def test_droid_pretraining_initializes_gr1_and_real_robot_runs(tmp_path):
+def test_droid_pretraining_initializes_gr1_and_real_robot_runs(run_fit, tmp_path):
     from data_prep.synthetic import GR1_MODALITY
 
     droid = _lerobot_root(tmp_path, "droid", version="v3.0", n_episodes=2, T=30, fps=15.0, action_dim=8,

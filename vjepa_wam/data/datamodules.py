@@ -251,8 +251,9 @@ class WAMDataModule(L.LightningDataModule):
         problems = []
         if list(cached["clip_offsets"]) != list(spec.clip_offsets) or cached["context_frames"] != spec.context_frames:
             problems.append(
-                f"data.init_args.clip_offsets/context_frames {list(spec.clip_offsets)}/{spec.context_frames}: the cache "
-                f"holds {cached['clip_offsets']}/{cached['context_frames']}; set those, or {rebuild} --clip-offsets`"
+                f"data.init_args.clip_offsets/context_frames {list(spec.clip_offsets)}/{spec.context_frames}: the "
+                f"cache holds {cached['clip_offsets']}/{cached['context_frames']}; set those, or {rebuild} "
+                "--clip-offsets`"
             )
         if spec.decision_stride % cached["decision_stride"]:
             problems.append(

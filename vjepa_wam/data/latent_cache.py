@@ -131,7 +131,8 @@ def check_encoder_identity(manifest: dict, directory: str | Path, expected: dict
         raise ValueError(
             f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in shown}) }, but the model uses "
             f"{ ({k: expected.get(k) for k in shown}) }: rebuild it with `vjepa-wam-prep latents --encoder "
-            f"{expected.get('name')} --weights ...`, or set model.init_args.encoder / encoder_weights to the cached ones"
+            f"{expected.get('name')} --weights ...`, or set model.init_args.encoder / encoder_weights to the cached "
+            "ones"
         )
 
 
@@ -155,7 +156,8 @@ class TextTokenCache:
         index_path = self.directory / "index.json"
         if not index_path.is_file():
             raise FileNotFoundError(
-                f"{index_path} not found: embed the prompts once with `vjepa-wam-prep text --root <root> --text-encoder NAME`"
+                f"{index_path} not found: embed the prompts once with "
+                "`vjepa-wam-prep text --root <root> --text-encoder NAME`"
             )
         self.index = json.loads(index_path.read_text())
         self.prompts: dict[str, list[int]] = self.index["prompts"]

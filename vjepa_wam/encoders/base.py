@@ -3,8 +3,8 @@
 Every registry entry owns exactly one :class:`PreprocessContract`, used in every stage (latent caching,
 online training, rollouts), for context and targets alike.  A family implements :meth:`embed`
 (pixels -> patch tokens, before the transformer blocks) and :meth:`blocks_forward` (tokens -> features);
-this base class implements the paper's two calls on top of them (REFERENCE "Frozen visual encoder
-call"):
+this base class implements the paper's two calls on top of them
+(docs/reference.md "Frozen visual encoder call"):
 
 * :meth:`encode_context`: future tokens are dropped right after patch embedding, so the transformer
   sees only the context tubelets and future pixels cannot influence the result;
@@ -116,7 +116,8 @@ class FrozenEncoder(nn.Module, abc.ABC):
         x = x[:, :, list(c.frames_per_tubelet)].flatten(1, 2)  # (BV, T', C, H, W)
         x = x.flatten(0, 1).float().div(255.0)
         if (hh, ww) != (c.resolution, c.resolution):
-            x = F.interpolate(x, size=(c.resolution, c.resolution), mode="bilinear", antialias=True, align_corners=False)
+            size = (c.resolution, c.resolution)
+            x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
         mean = torch.tensor(c.mean, device=x.device).view(1, 3, 1, 1)
         std = torch.tensor(c.std, device=x.device).view(1, 3, 1, 1)
         x = ((x - mean) / std).unflatten(0, (b * v, -1))  # (BV, T', C, R, R)

@@ -164,7 +164,8 @@ class StageModule(L.LightningModule):
         problems = [
             f"data.init_args.{name} {theirs!r} differs from model.init_args.{name} {ours!r}: the data section "
             f"follows the model section (drop data.init_args.{name})"
-            for name, ours, theirs in (("encoder", hp.encoder, dm.encoder), ("image_size", hp.image_size, dm.image_size),
+            for name, ours, theirs in (("encoder", hp.encoder, dm.encoder),
+                                       ("image_size", hp.image_size, dm.image_size),
                                        ("encoder_weights", hp.encoder_weights, dm.encoder_weights),
                                        ("text_encoder", hp.text_encoder, dm.text_encoder))
             if ours != theirs
@@ -178,8 +179,9 @@ class StageModule(L.LightningModule):
         for name, ours, theirs in (("context_tubelets", g.context_tubelets, dm.spec.context_tubelets),
                                    ("future_tubelets", g.future_tubelets, dm.spec.future_tubelets)):
             if ours != theirs:
-                problems.append(f"model.init_args.{name} {ours} but data.init_args.clip_offsets "
-                                f"{list(dm.spec.clip_offsets)} (context_frames {dm.spec.context_frames}) give {theirs}: "
+                offsets = list(dm.spec.clip_offsets)
+                problems.append(f"model.init_args.{name} {ours} but data.init_args.clip_offsets {offsets} "
+                                f"(context_frames {dm.spec.context_frames}) give {theirs}: "
                                 f"set --model.init_args.{name} {theirs}")
         if dm.state_dim != hp.state_dim:
             problems.append(f"model.init_args.state_dim {hp.state_dim} but the dataset's state is {dm.state_dim}-d "

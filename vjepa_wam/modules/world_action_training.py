@@ -168,7 +168,8 @@ class WorldActionTraining(StageModule):
         losses = self.model.loss(batch, self.hparams.lambda_future, generator=self.step_generator())
         on_step = split == "train"
         bs = batch[K.STATE].shape[0]
-        for name, value in ((K.LOSS_ACTION, losses.action), (K.LOSS_FUTURE, losses.future), (K.LOSS_TOTAL, losses.total)):
+        named = ((K.LOSS_ACTION, losses.action), (K.LOSS_FUTURE, losses.future), (K.LOSS_TOTAL, losses.total))
+        for name, value in named:
             self.log(f"{split}/{name}", value, on_step=on_step, on_epoch=not on_step, batch_size=bs,
                      prog_bar=name == K.LOSS_TOTAL, sync_dist=True)
         self.log_future_metrics(split, losses.future_pred_BND, batch.get(K.TARGET_LATENTS))
