@@ -49,6 +49,7 @@ def _lerobot(args: argparse.Namespace) -> None:
         action_key=args.action_key,
         view_names=args.view_names,
         fps_rtol=args.fps_rtol,
+        fps=args.fps,
     )
     _convert(source, args)
 
@@ -56,8 +57,9 @@ def _lerobot(args: argparse.Namespace) -> None:
 def _stats(args: argparse.Namespace) -> None:
     from data_prep.stats import compute_stats
 
-    s = compute_stats(args.root)
-    print(f"stats over {s['frames']} frames of {s['episodes']} episodes -> {args.root}/stats.json")
+    s = compute_stats(args.root, skip_corrupt=args.skip_corrupt_shards)
+    skipped = f" ({len(s['skipped_shards'])} corrupt shards skipped)" if s["skipped_shards"] else ""
+    print(f"stats over {s['frames']} frames of {s['episodes']} episodes{skipped} -> {args.root}/stats.json")
 
 
 def _text(args: argparse.Namespace) -> None:
@@ -82,9 +84,11 @@ def _latents(args: argparse.Namespace) -> None:
         spec=spec,
         views=args.views,
         image_size=args.image_size,
+        skip_corrupt=args.skip_corrupt_shards,
     )
     manifest = json.loads((out / "manifest.json").read_text())
-    print(f"{manifest['samples']} samples, {manifest['bytes_per_sample'] / 1e6:.3f} MB per sample -> {out}")
+    skipped = f" ({len(manifest['skipped_shards'])} corrupt shards skipped)" if manifest["skipped_shards"] else ""
+    print(f"{manifest['samples']} samples{skipped}, {manifest['bytes_per_sample'] / 1e6:.3f} MB per sample -> {out}")
 
 
 def _add_conversion_args(p: argparse.ArgumentParser) -> None:
@@ -144,6 +148,11 @@ def _add_lerobot(sub) -> None:
     p.add_argument(
         "--fps-rtol", type=float, default=0.05, help="tolerated relative declared-vs-measured fps difference"
     )
+    p.add_argument(
+        "--fps", type=float, default=None,
+        help="the data's true rate in Hz, overriding meta/info.json (LeRobot LIBERO ports declare 10 for 20 Hz "
+        "data); the manifest records the override",
+    )
     _add_conversion_args(p)
     p.set_defaults(func=_lerobot)
 
@@ -151,6 +160,7 @@ def _add_lerobot(sub) -> None:
 def _add_stats(sub) -> None:
     p = sub.add_parser("stats", help="per-dimension action/state mean, std, min, max, q01, q99 -> ROOT/stats.json")
     p.add_argument("--root", required=True, help="converted dataset root")
+    _add_skip_corrupt(p)
     p.set_defaults(func=_stats)
 
 
@@ -191,7 +201,16 @@ def _add_latents(sub) -> None:
     p.add_argument("--chunk", type=int, default=32, help="action-chunk length stored per sample (0: none)")
     p.add_argument("--action-stride", type=int, default=1, help="frames between chunk steps")
     p.add_argument("--views", nargs="+", default=None, help="views in model order (default: all stored)")
+    _add_skip_corrupt(p)
     p.set_defaults(func=_latents)
+
+
+def _add_skip_corrupt(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--skip-corrupt-shards", action="store_true",
+        help="report and leave out episode shards that fail their manifest sha256 or cannot be read, instead of "
+        "stopping at the first",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,7 +4,8 @@ For every training sample (episode, decision step t, every ``stride`` frames) th
 offsets is encoded twice, as in training (REFERENCE "Frozen visual encoder call"): the context path
 (future tokens dropped after patch embedding) and the target path (whole clip, per-token LayerNorm,
 future positions).  Latent shard ``i`` holds the samples of episode shard ``i``, written atomically
-with a summary beside it, so an interrupted run re-run skips the finished shards.  Dataloader workers
+with a summary beside it, so an interrupted run re-run skips the finished shards (those that still match
+their summary's sha256).  Episode shards are checked against their manifest's sha256 as they stream.  Dataloader workers
 (``num_workers``) cut clips while the main process encodes batches on the device (CUDA when present,
 bf16 autocast there, fp32 on CPU); the format is described in ``vjepa_wam/data/latent_cache.py``.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -24,11 +26,14 @@ from tqdm import tqdm
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.samples import SampleSpec, action_chunk, clip_video, sample_id
 from vjepa_wam.data.shards import (
+    EPISODE_MEMBERS,
+    ShardError,
     decode_episode,
     iter_records,
     json_bytes,
     load_manifest,
     npy_bytes,
+    sha256_file,
     write_json_atomic,
     write_tar_atomic,
 )
@@ -47,26 +52,37 @@ class _ClipStream(IterableDataset):
         info = get_worker_info()
         worker, workers = (info.id, info.num_workers) if info is not None else (0, 1)
         for index, shard in self.shards[worker::workers]:
-            order = 0
-            for key, parts in iter_records(self.root / shard["path"], expected=shard["episodes"]):
-                ep = decode_episode(key, parts, self.views)
-                for t in self.spec.decision_steps(ep.length):
-                    item = {
-                        "shard": index,
-                        "order": order,
-                        "episode_id": ep.episode_id,
-                        "t": t,
-                        "instructions": ep.instructions,
-                        "state": ep.state[t].astype(np.float32),
-                        "video": torch.from_numpy(clip_video(ep, t, self.spec, self.views)),
-                    }
-                    if self.spec.chunk:
-                        item["actions"], item["mask"] = action_chunk(
-                            ep.actions, t, self.spec.chunk, self.spec.action_stride
-                        )
-                    yield item
-                    order += 1
-            yield {"shard": index, "done": order}
+            try:
+                order = yield from self._shard_clips(index, shard)
+            except ShardError as exc:  # reported by the main process: a worker's traceback would bury it
+                yield {"shard": index, "error": str(exc)}
+            else:
+                yield {"shard": index, "done": order}
+
+    def _shard_clips(self, index: int, shard: dict) -> Iterator[dict]:
+        """Clips of one episode shard (checked against its sha256 as it streams); returns how many."""
+        order = 0
+        path = self.root / shard["path"]
+        records = iter_records(path, expected=shard["episodes"], sha256=shard["sha256"], require=EPISODE_MEMBERS)
+        for key, parts in records:
+            ep = decode_episode(key, parts, self.views, shard=path)
+            for t in self.spec.decision_steps(ep.length):
+                item = {
+                    "shard": index,
+                    "order": order,
+                    "episode_id": ep.episode_id,
+                    "t": t,
+                    "instructions": ep.instructions,
+                    "state": ep.state[t].astype(np.float32),
+                    "video": torch.from_numpy(clip_video(ep, t, self.spec, self.views)),
+                }
+                if self.spec.chunk:
+                    item["actions"], item["mask"] = action_chunk(
+                        ep.actions, t, self.spec.chunk, self.spec.action_stride
+                    )
+                yield item
+                order += 1
+        return order
 
 
 def resolve_device(device: str) -> torch.device:
@@ -111,6 +127,15 @@ class _Encoder:
         self.records: dict[int, dict[int, list]] = {}
         self.shapes: dict[str, list[int]] = {}
 
+    def count(self, shard: int) -> int:
+        """Clips of episode shard ``shard`` received so far (encoded or pending)."""
+        return len(self.records.get(shard, {})) + sum(p["shard"] == shard for p in self.pending)
+
+    def drop(self, shard: int) -> None:
+        """Forgets the clips of ``shard`` (its episode shard turned out to be corrupt)."""
+        self.records.pop(shard, None)
+        self.pending = [p for p in self.pending if p["shard"] != shard]
+
     def add(self, item: dict) -> None:
         self.pending.append(item)
         if len(self.pending) >= self.batch_size:
@@ -153,8 +178,8 @@ def _finished(out: Path, index: int) -> dict | None:
     summary = tar.with_suffix(".json")
     if tar.is_file() and summary.is_file():
         info = json.loads(summary.read_text())
-        if info.get("bytes") == tar.stat().st_size:
-            return info
+        if info.get("bytes") == tar.stat().st_size and info.get("sha256") == sha256_file(tar):
+            return info  # a shard that fails its checksum is encoded again
     return None
 
 
@@ -169,8 +194,14 @@ def write_latents(
     spec: SampleSpec | None = None,
     views: list[str] | None = None,
     image_size: int | None = None,
+    skip_corrupt: bool = False,
 ) -> Path:
-    """Encode every sample of the dataset at ``root``; returns the latent cache directory."""
+    """Encode every sample of the dataset at ``root``; returns the latent cache directory.
+
+    Episode shards are checked against the manifest's sha256 as they stream: one that fails raises
+    :class:`ShardError` naming it, or with ``skip_corrupt`` is reported, left out of the cache (listed under
+    ``skipped_shards``) and encoded by a later run once it is intact.
+    """
     from vjepa_wam.encoders import build_encoder
 
     root, spec = Path(root), spec or SampleSpec()
@@ -192,28 +223,37 @@ def write_latents(
     total = sum(len(spec.decision_steps(n)) for _, s in pending for n in s["lengths"])
     worker = _Encoder(enc, spec, dev, batch_size, codec)
     loader = DataLoader(_ClipStream(root, pending, spec, views), batch_size=None, num_workers=num_workers)
-    done: dict[int, int] = {}
     with tqdm(total=total, desc=f"latents {encoder}", unit="sample") as bar:
-        for item in loader:
-            if "done" in item:
-                done[item["shard"]] = item["done"]
-            else:
-                worker.add(item)
-                bar.update(1)
-            for index in [
-                i
-                for i, n in done.items()
-                if len(worker.records.get(i, {})) + sum(p["shard"] == i for p in worker.pending) == n
-            ]:
-                worker.flush()
-                summaries[index] = _write_shard(out, index, worker.records.pop(index, {}), manifest["shards"][index])
-                del done[index]
+        skipped = _encode(loader, worker, out, manifest["shards"], summaries, bar, skip_corrupt)
     for stale in (out / "shards").glob("*.tmp"):
         stale.unlink()
-    write_json_atomic(
-        out / "manifest.json", _manifest(root, identity, precision, spec, views, worker.shapes, summaries, out)
-    )
+    latent_manifest = _manifest(root, identity, precision, spec, views, worker.shapes, summaries, out)
+    write_json_atomic(out / "manifest.json", latent_manifest | {"skipped_shards": skipped})
     return out
+
+
+def _encode(loader, worker: _Encoder, out: Path, shards: list[dict], summaries: dict, bar: tqdm, skip_corrupt: bool):
+    """Encodes the loader's clips, writing each latent shard once all of its clips are encoded; returns the
+    episode shards skipped as corrupt (``skip_corrupt``; else the first one raises :class:`ShardError`)."""
+    done: dict[int, int] = {}
+    skipped = []
+    for item in loader:
+        if "error" in item:
+            worker.drop(item["shard"])
+            if not skip_corrupt:
+                raise ShardError(item["error"])
+            tqdm.write(f"skipping shard: {item['error']}", file=sys.stderr)
+            skipped.append(shards[item["shard"]]["path"])
+        elif "done" in item:
+            done[item["shard"]] = item["done"]
+        else:
+            worker.add(item)
+            bar.update(1)
+        for index in [i for i, n in done.items() if worker.count(i) == n]:
+            worker.flush()
+            summaries[index] = _write_shard(out, index, worker.records.pop(index, {}), shards[index])
+            del done[index]
+    return skipped
 
 
 def _spec_json(spec: SampleSpec) -> dict:

@@ -13,7 +13,9 @@ Read directly with pyarrow and PyAV (H.264 and AV1), never through the ``lerobot
 Presets fill in the keys of known datasets (REFERENCE "Real data layouts"): ``libero`` (the LeRobot
 LIBERO ports, 20 Hz), ``droid`` (``droid_1.0.1``, 15 Hz, three cameras, three instructions) and ``gr1``
 (RoboCasa-GR1 GR00T data, ``meta/modality.json`` slicing the 44-d state/action to the 29-d
-arm/hand/waist subset).  Declared fps is checked against the parquet timestamps.
+arm/hand/waist subset).  The rate in ``meta/info.json`` is checked against the preset's and against the
+parquet timestamps; ``fps`` overrides a wrong declaration (the LeRobot LIBERO ports declare 10 fps for LIBERO's
+20 Hz control, and write timestamps at the declared rate), and the manifest records that it did.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from data_prep.shards import EpisodeError, FileHashes, check_fps, measured_fps, validate_episode
+from data_prep.shards import EpisodeError, FileHashes, measured_fps, validate_episode
 from vjepa_wam.data.shards import Episode, check_view_name, sanitize_key
 
 IMAGE_PREFIX = "observation.images."
@@ -98,6 +100,10 @@ class EpisodeInfo:
     length: int
     tasks: tuple[str, ...]
     row: dict = field(default_factory=dict, compare=False, hash=False)  # v3.0 metadata row
+
+    @property
+    def key(self) -> str:
+        return f"episode_{self.index:06d}"
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -251,6 +257,7 @@ class LeRobotSource:
         view_names: override the shard view names (one per image key).
         state_key / action_key: override the preset's columns.
         fps_rtol: tolerated relative difference between declared and measured fps.
+        fps: the data's true rate in Hz, overriding ``meta/info.json`` (recorded in the manifest); None: trust it.
     """
 
     name = "lerobot"
@@ -264,6 +271,7 @@ class LeRobotSource:
         action_key: str | None = None,
         view_names: list[str] | None = None,
         fps_rtol: float = 0.05,
+        fps: float | None = None,
     ) -> None:
         self.root = Path(src)
         info_path = self.root / "meta" / "info.json"
@@ -293,12 +301,36 @@ class LeRobotSource:
                 f"{len(names)} view names {list(names)} for {len(self.image_keys)} image keys {self.image_keys}"
             )
         self.views = [check_view_name(n) for n in names]
-        self.fps = float(self.info["fps"])
-        if self.preset.fps is not None:
-            check_fps(self.preset.fps, self.fps, info_path, "-", "fps", fps_rtol)
         self.fps_rtol = fps_rtol
+        self.declared_fps, self.fps = self._rates(fps, info_path)
         self.slices = self._modality_slices()
         self.hashes = FileHashes(self.root)
+
+    def _rates(self, fps: float | None, info_path: Path) -> tuple[float, float]:
+        """(rate declared in info.json, rate the episodes are recorded at) after checking them against the preset."""
+        declared = float(self.info["fps"])
+        rate = declared if fps is None else float(fps)
+        expected = self.preset.fps
+        if expected is not None and abs(rate - expected) > self.fps_rtol * expected:
+            said = f"--fps says {rate:g}" if fps is not None else f"it declares fps {declared:g}"
+            raise ValueError(
+                f"{info_path}: {said}, but the {self.preset_name} preset expects {expected:g} fps. If the data runs at "
+                f"{expected:g} Hz (LeRobot ports of LIBERO declare 10 for 20 Hz data), pass --fps {expected:g}: the "
+                "manifest records the override"
+            )
+        return declared, rate
+
+    def _check_timestamps(self, table, path: Path, ep: EpisodeInfo) -> None:
+        """The parquet timestamps must run at the declared rate (written from it) or at the ``--fps`` override."""
+        measured = measured_fps(np.asarray(table["timestamp"].to_pylist()))
+        rates = sorted({self.declared_fps, self.fps})
+        if any(abs(measured - r) <= self.fps_rtol * r for r in rates):
+            return
+        said = f"declares fps {self.declared_fps:g}" + (f" and --fps says {self.fps:g}" if len(rates) > 1 else "")
+        raise EpisodeError(
+            path, ep.index, "timestamp",
+            f"the timestamps measure {measured:.3g} fps but meta/info.json {said}: pass --fps with the data's rate",
+        )
 
     def _resolve_image_keys(self, image_keys: list[str] | None, info_path: Path) -> list[str]:
         if image_keys:
@@ -373,7 +405,8 @@ class LeRobotSource:
             return _decode_images(table[key].to_pylist(), path, ep.index, key)
         video, start, stop = self.layout.video(ep, key)
         self.hashes(video)
-        return decode_video(video, start, stop, self.fps, ep.index, key)
+        # frames are matched to [start, stop) within half a frame: the denser of the two rates keeps that exact
+        return decode_video(video, start, stop, max(self.fps, self.declared_fps), ep.index, key)
 
     def load(self, ep: EpisodeInfo) -> Episode:
         path = self.layout.data_file(ep)
@@ -385,14 +418,7 @@ class LeRobotSource:
                 path, ep.index, "length", f"{table.num_rows} rows but the episode metadata says {ep.length}"
             )
         if "timestamp" in table.column_names and table.num_rows > 1:
-            check_fps(
-                self.fps,
-                measured_fps(np.asarray(table["timestamp"].to_pylist())),
-                path,
-                ep.index,
-                "timestamp",
-                self.fps_rtol,
-            )
+            self._check_timestamps(table, path, ep)
         frames = {}
         for view, key in zip(self.views, self.image_keys):
             frames[view] = self._frames(table, ep, key, path)
@@ -430,4 +456,6 @@ class LeRobotSource:
             "actions": self.slices.get("action") or self.preset.action_key,
             "image_orientation": self.preset.orientation,
             "fps": self.fps,
+            "declared_fps": self.declared_fps,
+            "fps_overridden": self.fps != self.declared_fps,
         }

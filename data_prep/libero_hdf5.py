@@ -36,6 +36,7 @@ ORIENTATION = (
 class DemoRef:
     file: Path
     demo: str
+    key: str  # '<file relative to the source root>/<demo>'
 
 
 def _demo_index(name: str) -> int:
@@ -78,7 +79,8 @@ class LiberoHDF5Source:
                 if "data" not in f:
                     raise EpisodeError(path, "-", "data", "no 'data' group: not a LIBERO demo file")
                 demos = sorted(f["data"].keys(), key=lambda n: (_demo_index(n), n))
-            refs += [DemoRef(path, d) for d in demos]
+            rel = path.relative_to(self.root).as_posix() if path.is_relative_to(self.root) else path.name
+            refs += [DemoRef(path, d, f"{rel}/{d}") for d in demos]
         return refs
 
     @staticmethod

@@ -5,12 +5,17 @@ a ``load(ref) -> Episode`` that reads and checks one of them.  Sources list thei
 (one LIBERO file per task, one demo file per instruction), and a streaming loader's shuffle buffer holds
 only a few shards, so ``shuffle_seed`` can put the references in a seeded random order first, which mixes
 tasks within every shard (``None``, the default, keeps the source's order).  Shard ``i`` holds references
-``[i * shard_size, (i + 1) * shard_size)`` of that order, which ``shards/order.json`` records, so the
-shard an episode lands in never depends on what was written before: an interrupted run re-run skips every
-shard whose tar and summary both exist and rewrites the rest, and the result is byte-identical to an
-uninterrupted run.  Each shard is written to ``<name>.tmp`` and renamed; its summary
-(``episodes-%06d.json``) is written after it, so a shard without a summary is treated as unfinished.  The
-manifest is assembled from the summaries at the end.
+``[i * shard_size, (i + 1) * shard_size)`` of that order, so the shard an episode lands in never depends on
+what was written before, and the result of a resumed run is byte-identical to an uninterrupted one.
+
+``shards/order.json`` records the plan (the references' keys, their order, shard size and frame codec) once
+the first shard is finished.  A re-run with the same plan keeps every finished shard whose tar still matches
+its summary's sha256 and whose source files are unchanged (a shard that skipped bad episodes is written again,
+so a fixed file is picked up) and writes the rest.  A re-run with another plan (a bad file removed, another
+``--shuffle-seed``) starts over when the previous conversion never finished, and is refused when it did (a
+finished dataset is never rewritten in another order).  Each shard is written to ``<name>.tmp`` and renamed;
+a failure removes the temp file; its summary (``episodes-%06d.json``) is written after it, so a shard without
+a summary is treated as unfinished.  The manifest is assembled from the summaries at the end.
 
 Validation raises :class:`EpisodeError` (a ValueError naming file, episode and key); with
 ``skip_bad`` the episode is reported on stderr, recorded under ``skipped`` in the manifest, and left out.
@@ -18,6 +23,7 @@ Validation raises :class:`EpisodeError` (a ValueError naming file, episode and k
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import sys
@@ -50,12 +56,18 @@ class EpisodeError(ValueError):
 
 
 class EpisodeSource(Protocol):
-    """What a converter provides to :func:`write_dataset`."""
+    """What a converter provides to :func:`write_dataset`.
+
+    ``hashes`` computes the sha256 of the source files (relative to the source root) that episodes list in
+    ``Episode.source["files"]``; a resumed conversion re-checks them to find shards whose sources changed.
+    """
 
     name: str
+    hashes: FileHashes
 
     def refs(self) -> Sequence[Any]:
-        """Deterministic, ordered episode references (cheap: no frames loaded)."""
+        """Deterministic, ordered episode references (cheap: no frames loaded), each with a ``key`` (str) that
+        names it the same way in every run (file relative to the source root and demo, episode index)."""
 
     def load(self, ref: Any) -> Episode:
         """Read and validate one episode; raise :class:`EpisodeError` on bad input."""
@@ -66,14 +78,6 @@ class EpisodeSource(Protocol):
 
 
 # -- validation --------------------------------------------------------------------------------------
-def check_fps(
-    declared: float, measured: float, file: str | Path, episode: str | int, key: str, rtol: float = 0.05
-) -> None:
-    """Declared vs measured frame rate (LeRobot ports sometimes declare 10 Hz for 20 Hz data)."""
-    if not math.isfinite(measured) or abs(measured - declared) > rtol * declared:
-        raise EpisodeError(file, episode, key, f"declared fps {declared:g} but the data measures {measured:.3g} fps")
-
-
 def measured_fps(timestamps_T: np.ndarray) -> float:
     """Frame rate from per-frame timestamps in seconds (median step; inf for a single frame)."""
     steps = np.diff(np.asarray(timestamps_T, dtype=np.float64).reshape(-1))
@@ -172,11 +176,23 @@ def _write_shard(source: EpisodeSource, refs: Sequence[Any], path: Path, codec: 
     }
 
 
-def _finished_summary(tar: Path, summary: Path) -> dict | None:
+def _finished_summary(tar: Path, summary: Path, source: EpisodeSource) -> dict | None:
+    """The summary of a finished shard that can be kept as it is, else None (the shard is written again)."""
     if not (tar.is_file() and summary.is_file()):
         return None
     info = json.loads(summary.read_text())
-    return info if info.get("bytes") == tar.stat().st_size else None
+    if info.get("bytes") != tar.stat().st_size or info.get("sha256") != sha256_file(tar):
+        tqdm.write(f"rewriting {tar}: it fails its summary's sha256", file=sys.stderr)
+        return None
+    if info["skipped"]:  # its bad episodes may have been fixed since
+        return None
+    changed = sorted(
+        {rel for e in info["episode_list"] for rel, d in e["source_files"].items() if source.hashes.current(rel) != d}
+    )
+    if changed:
+        tqdm.write(f"rewriting {tar}: its source files changed ({', '.join(changed[:3])})", file=sys.stderr)
+        return None
+    return info
 
 
 def _consistent(values: list, what: str) -> Any:
@@ -240,23 +256,49 @@ def episode_order(count: int, shuffle_seed: int | None) -> list[int]:
     return [int(i) for i in np.random.default_rng(shuffle_seed).permutation(count)]
 
 
-def _check_order(shard_dir: Path, order: dict) -> None:
-    """Record the episode order of a new dataset; refuse to resume one written in another order."""
-    path = shard_dir / ORDER_FILE
-    if path.is_file():
-        found = json.loads(path.read_text())
-    elif any(shard_dir.glob("episodes-*.json")):  # written before the order was recorded: source order
-        found = {"shuffle_seed": None, "episodes": order["episodes"]}
-    else:
-        found = order
-    if found != order:
+def conversion_plan(refs: Sequence[Any], shuffle_seed: int | None, shard_size: int, codec: str) -> dict:
+    """What decides each shard's content (``shards/order.json``): which references, in which order, how packed."""
+    keys = json.dumps([ref.key for ref in refs]).encode()
+    return {
+        "shuffle_seed": shuffle_seed,
+        "episodes": len(refs),
+        "refs_sha256": hashlib.sha256(keys).hexdigest(),
+        "shard_size": shard_size,
+        "frame_codec": codec,
+    }
+
+
+def _claim_plan(out: Path, plan: dict) -> None:
+    """Checks ``plan`` against the one the shards under ``out`` were written with.
+
+    The same plan resumes.  Another plan refuses a finished dataset (one with a manifest) and otherwise discards
+    the unfinished conversion's shards: they hold other episodes than this run would put there.
+    """
+    path = out / "shards" / ORDER_FILE
+    found = json.loads(path.read_text()) if path.is_file() else None
+    if found == plan:
+        return
+    if (out / "manifest.json").is_file():
+        if found is None:
+            raise ValueError(
+                f"{out}: a converted dataset without shards/{ORDER_FILE}, so its episode order is unknown: convert "
+                "into an empty --out (or delete this one)"
+            )
+        differs = "; ".join(f"{k} {found.get(k)!r} there, {v!r} now" for k, v in plan.items() if found.get(k) != v)
         raise ValueError(
-            f"{path}: the shards there were written in episode order {found}, this run asks for {order}; "
-            "resuming would mix the two orders (episodes twice or missing). Use the same --shuffle-seed "
-            "(none for the source's order) or write to an empty --out"
+            f"{path}: the dataset at {out} was converted with another episode list or order ({differs}); "
+            f"resuming would mix the two (episodes twice or missing): pass the same source and options "
+            f"(--shuffle-seed, --shard-size, --frame-codec), or convert into an empty --out"
         )
-    if not path.is_file():
-        write_json_atomic(path, order)
+    stale = sorted(p for p in (out / "shards").glob("episodes-*") if p.suffix in (".tar", ".json"))
+    if stale:
+        tqdm.write(
+            f"{out}: discarding {len(stale)} files of an unfinished conversion of another episode list or order",
+            file=sys.stderr,
+        )
+    for file in stale:
+        file.unlink()
+    path.unlink(missing_ok=True)
 
 
 def write_dataset(
@@ -270,36 +312,36 @@ def write_dataset(
     """Convert every episode of ``source`` into ``<out>/shards/episodes-%06d.tar`` + ``<out>/manifest.json``.
 
     Episodes go into shards in the source's order, or in the seeded random order of ``shuffle_seed``.
-    Resumable: finished shards (tar + summary) are kept as they are.  Returns the manifest.
+    Resumable and re-runnable after a failure (see the module docstring).  Returns the manifest.
     """
     if shard_size < 1:
         raise ValueError(f"shard size must be >= 1, got {shard_size}")
     out = Path(out)
     shard_dir = out / "shards"
     shard_dir.mkdir(parents=True, exist_ok=True)
+    for stale in shard_dir.glob("*.tmp"):  # a killed run's partial shard
+        stale.unlink()
     listed = list(source.refs())
     if not listed:
         raise ValueError(f"{source.name}: no episodes found in the source")
-    _check_order(shard_dir, {"shuffle_seed": shuffle_seed, "episodes": len(listed)})
     refs = [listed[i] for i in episode_order(len(listed), shuffle_seed)]
-    n_shards = math.ceil(len(refs) / shard_size)
+    plan = conversion_plan(refs, shuffle_seed, shard_size, codec)
+    _claim_plan(out, plan)
     summaries = []
     with tqdm(total=len(refs), desc=source.name, unit="ep") as bar:
-        for i in range(n_shards):
+        for i in range(math.ceil(len(refs) / shard_size)):
             chunk = refs[i * shard_size : (i + 1) * shard_size]
-            tar, summary_path = (
-                shard_dir / SHARD_PATTERN.format(i),
-                shard_dir / SHARD_PATTERN.format(i).replace(".tar", ".json"),
-            )
-            summary = _finished_summary(tar, summary_path)
+            tar = shard_dir / SHARD_PATTERN.format(i)
+            summary_path = tar.with_suffix(".json")
+            summary = _finished_summary(tar, summary_path, source)
             if summary is None:
                 summary = _write_shard(source, chunk, tar, codec, skip_bad, bar)
                 write_json_atomic(summary_path, summary)
             else:
                 bar.update(len(chunk))
+            if not (shard_dir / ORDER_FILE).is_file():  # recorded with the first finished shard
+                write_json_atomic(shard_dir / ORDER_FILE, plan)
             summaries.append(summary)
-    for stale in shard_dir.glob("*.tmp"):
-        stale.unlink()
     manifest = build_manifest(source, summaries, shard_size, codec, shuffle_seed)
     if manifest["episodes"] == 0:
         raise ValueError(f"{source.name}: every episode was skipped as bad; see 'skipped' in {shard_dir}/*.json")
@@ -319,3 +361,8 @@ class FileHashes:
         if rel not in self._cache:
             self._cache[rel] = sha256_file(path)
         return rel, self._cache[rel]
+
+    def current(self, rel: str) -> str | None:
+        """sha256 of ``root/rel`` as it is now (None when it no longer exists), computed once per run."""
+        path = self.root / rel
+        return self(path)[1] if path.is_file() else None

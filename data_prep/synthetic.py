@@ -6,6 +6,8 @@
   ``meta/*.jsonl``) or v3.0 (many episodes per parquet / MP4 file, ``meta/tasks.parquet`` and
   ``meta/episodes/chunk-XXX/file-XXX.parquet`` with from/to timestamps), MP4s written by PyAV in
   H.264 or AV1, optionally with DROID's three instruction columns or GR00T's ``meta/modality.json``.
+* :func:`flip_bit`, :func:`write_foreign_tar`, :func:`relist_shard`: the damage that shard checks must catch
+  (bit rot, a foreign tar listed as a shard), for tests and ``docs/integrity_cases.py``.
 
 Frames are smooth gradients with a moving square, so that consecutive frames differ and tiny encoders
 produce non-trivial latents.
@@ -417,3 +419,36 @@ def prepare_tiny_libero(
     if encoder is not None:
         write_latents(root, encoder, device="cpu", spec=SampleSpec(chunk=chunk, decision_stride=stride))
     return root
+
+
+# -- damaged shards -----------------------------------------------------------------------------------------
+def flip_bit(path: str | Path, fraction: float = 0.5) -> None:
+    """Flips one bit at ``fraction`` of a file's length: same size, as bit rot does."""
+    path = Path(path)
+    data = bytearray(path.read_bytes())
+    data[int(len(data) * fraction)] ^= 0x10
+    path.write_bytes(bytes(data))
+
+
+def write_foreign_tar(path: str | Path) -> None:
+    """A tar of other files (a README and an image) where a shard should be."""
+    import io
+    import tarfile
+
+    with tarfile.open(path, "w") as tar:
+        for name, data in (("readme.txt", b"not a shard\n"), ("image.png", b"\x89PNG" + bytes(64))):
+            info = tarfile.TarInfo(name)
+            info.size = len(data)
+            tar.addfile(info, io.BytesIO(data))
+
+
+def relist_shard(root: str | Path, shard_path: str) -> None:
+    """Rewrites the manifest's sha256 and size of one shard, so that a foreign tar is listed as if it were it."""
+    from vjepa_wam.data.shards import sha256_file
+
+    root = Path(root)
+    manifest = json.loads((root / "manifest.json").read_text())
+    for shard in manifest["shards"]:
+        if shard["path"] == shard_path:
+            shard["sha256"], shard["bytes"] = sha256_file(root / shard_path), (root / shard_path).stat().st_size
+    (root / "manifest.json").write_text(json.dumps(manifest))

@@ -8,6 +8,7 @@ import shutil
 import pytest
 import torch
 
+from data_prep.synthetic import flip_bit, relist_shard, write_foreign_tar
 from vjepa_wam import constants as K
 from vjepa_wam.data.datamodules import JointDataModule, PretrainDataModule
 from vjepa_wam.data.shards import ShardError
@@ -164,6 +165,39 @@ def test_truncated_shard_raises_or_is_skipped(tiny_root, dm_kwargs, tmp_path, mo
     kwargs = dm_kwargs | {"root": str(root), "latents": mode}
     with pytest.raises(ShardError, match=str(shard)):
         list(JointDataModule(**kwargs).train_dataloader())
-    with pytest.warns(UserWarning, match="truncated"):
+    with pytest.warns(UserWarning, match=rf"shard {shard} is corrupted: .*\(skipped\)"):
         ids = set(_by_id(JointDataModule(**kwargs, skip_corrupt_shards=True).train_dataloader()))
-    assert ids < _all_ids(tiny_root) and len(ids) >= 5 * (T // STRIDE)
+    assert ids == _all_ids(tiny_root) - _shard_ids(tiny_root, 2)  # skipped whole, before its first record
+
+
+def _shard_ids(root, index):
+    manifest = json.loads((root / "manifest.json").read_text())
+    return {f"{e}/{t}" for e in manifest["shards"][index]["episode_ids"] for t in range(0, T, STRIDE)}
+
+
+@pytest.mark.parametrize(
+    "mode, pattern", [("cached", "latents/*/shards/latents-000002.tar"), ("online", "shards/episodes-000002.tar")]
+)
+def test_a_bit_flip_raises_naming_the_shard_or_is_skipped_whole(tiny_root, dm_kwargs, tmp_path, mode, pattern):
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    shard = next(root.glob(pattern))
+    flip_bit(shard, 0.6)  # same size: only the checksum can tell
+    kwargs = dm_kwargs | {"root": str(root), "latents": mode}
+    with pytest.raises(ShardError, match=rf"shard {shard} is corrupted: its sha256 is \w+\.\.\. but the manifest"):
+        list(JointDataModule(**kwargs).train_dataloader())
+    with pytest.warns(UserWarning, match=rf"shard {shard} is corrupted.*\(skipped\)"):
+        ids = set(_by_id(JointDataModule(**kwargs, skip_corrupt_shards=True).train_dataloader()))
+    assert ids == _all_ids(tiny_root) - _shard_ids(tiny_root, 2)  # no sample of the corrupted shard
+
+
+@pytest.mark.parametrize("mode", ["cached", "online"])
+def test_a_foreign_tar_among_the_shards_names_the_file_and_what_is_missing(tiny_root, dm_kwargs, tmp_path, mode):
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    directory = next((root / "latents").iterdir()) if mode == "cached" else root
+    name = "latents-000001.tar" if mode == "cached" else "episodes-000001.tar"
+    write_foreign_tar(directory / "shards" / name)
+    relist_shard(directory, f"shards/{name}")
+    with pytest.raises(ShardError, match=rf"shard {directory / 'shards' / name}: record 'readme' has no meta.json"):
+        list(JointDataModule(**(dm_kwargs | {"root": str(root), "latents": mode})).train_dataloader())

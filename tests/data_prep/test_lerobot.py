@@ -55,16 +55,34 @@ def test_libero_port_round_trip(tmp_path, version, codec):
             assert np.abs(ep.frames[view].astype(np.float32) - other).mean() > 3 * error
 
 
-def test_declared_fps_mismatch(tmp_path):
+def test_declared_fps_mismatch_names_declared_and_expected_rates(tmp_path):
+    # info.json says 10; the timestamps run at 20 (the data's rate)
     src = write_lerobot_dataset(tmp_path / "src", LeRobotSpec(fps=20.0, declared_fps=10.0, n_episodes=1, T=8))
-    with pytest.raises(
-        EpisodeError, match=r"info.json: episode -: key 'fps': declared fps 20 but the data measures 10"
-    ):
+    with pytest.raises(ValueError, match=r"info.json: it declares fps 10, but the libero preset expects 20 fps\. "
+                                         r"If the data runs at 20 Hz .* pass --fps 20"):
         LeRobotSource(src, preset="libero")
     with pytest.raises(EpisodeError) as info:  # no preset: the timestamps contradict info.json
         write_dataset(LeRobotSource(src), tmp_path / "out")
     msg = str(info.value)
-    assert "episode_000000.parquet" in msg and "episode 0" in msg and "'timestamp'" in msg and "declared fps 10" in msg
+    assert "episode_000000.parquet" in msg and "episode 0" in msg and "'timestamp'" in msg
+    assert "the timestamps measure 20 fps but meta/info.json declares fps 10: pass --fps" in msg
+    with pytest.raises(EpisodeError, match="measure 20 fps but meta/info.json declares fps 10 and --fps says 30"):
+        write_dataset(LeRobotSource(src, fps=30.0), tmp_path / "out30")
+
+
+@pytest.mark.parametrize("timestamps", [20.0, 10.0], ids=["timestamps-at-the-data-rate", "timestamps-as-declared"])
+def test_fps_override_converts_and_is_recorded(tmp_path, timestamps):
+    # LeRobot ports of LIBERO declare 10 fps for 20 Hz data, and mostly write their timestamps from that declaration
+    src = write_lerobot_dataset(tmp_path / "src", LeRobotSpec(fps=timestamps, declared_fps=10.0, n_episodes=2, T=8))
+    out = tmp_path / "out"
+    assert main(["lerobot", "--src", str(src), "--out", str(out), "--preset", "libero", "--fps", "20"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["fps"] == 20.0
+    assert manifest["source"].items() >= {"fps": 20.0, "declared_fps": 10.0, "fps_overridden": True}.items()
+    assert [e.fps for e in iter_episodes(out)] == [20.0, 20.0] and [e.length for e in iter_episodes(out)] == [8, 8]
+    plain = write_dataset(LeRobotSource(write_lerobot_dataset(tmp_path / "ok", LeRobotSpec(n_episodes=1, T=8))),
+                          tmp_path / "ok_out")
+    assert plain["source"]["fps_overridden"] is False and plain["source"]["declared_fps"] == 20.0
 
 
 def test_missing_key_nan_and_video_length(tmp_path):

@@ -160,7 +160,10 @@ def test_shards_mix_tasks_in_a_recorded_seeded_order(libero_src, tmp_path):
     order = [i for s in mixed["shards"] for i in s["episode_ids"]]
     assert sorted(order) == source_ids and order == [source_ids[i] for i in prep_shards.episode_order(4, 0)]
     assert all(len({i.split("__")[1] for i in s["episode_ids"]}) == 2 for s in mixed["shards"])
-    assert json.loads((tmp_path / "mixed" / "shards" / "order.json").read_text()) == {"shuffle_seed": 0, "episodes": 4}
+    plan = json.loads((tmp_path / "mixed" / "shards" / "order.json").read_text())
+    assert plan == prep_shards.conversion_plan([LiberoHDF5Source(libero_src).refs()[i] for i in
+                                                 prep_shards.episode_order(4, 0)], 0, 2, "npy")
+    assert plan["shuffle_seed"] == 0 and plan["episodes"] == 4
     cli = tmp_path / "cli"
     argv = ["libero-hdf5", "--src", str(libero_src), "--out", str(cli), "--shard-size", "2", "--shuffle-seed", "0"]
     assert main(argv) == 0
@@ -168,9 +171,11 @@ def test_shards_mix_tasks_in_a_recorded_seeded_order(libero_src, tmp_path):
         s["episode_ids"] for s in mixed["shards"]
     ]
     assert write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=0) == mixed
-    with pytest.raises(ValueError, match=r"order.json: .*'shuffle_seed': 0.*'shuffle_seed': 3"):
+    with pytest.raises(ValueError, match=r"order.json: .*shuffle_seed 0 there, 3 now"):
         write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=3)
     assert write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=2, shuffle_seed=0) == mixed
-    (tmp_path / "kept" / "shards" / "order.json").unlink()  # a dataset written before the order was recorded
-    with pytest.raises(ValueError, match="'shuffle_seed': None"):
-        write_dataset(LiberoHDF5Source(libero_src), tmp_path / "kept", shard_size=2, shuffle_seed=0)
+    with pytest.raises(ValueError, match=r"order.json: .*shard_size 2 there, 1 now"):
+        write_dataset(LiberoHDF5Source(libero_src), tmp_path / "mixed", shard_size=1, shuffle_seed=0)
+    (tmp_path / "kept" / "shards" / "order.json").unlink()  # a finished dataset whose order is unknown
+    with pytest.raises(ValueError, match="without shards/order.json, so its episode order is unknown"):
+        write_dataset(LiberoHDF5Source(libero_src), tmp_path / "kept", shard_size=2, shuffle_seed=None)

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vjepa_wam.data.shards import npy_bytes, npy_load
+from vjepa_wam.data.shards import check_shard_entries, npy_bytes, npy_load
 
 LATENT_FORMAT = "vjepa_wam.latents/1"
 TEXT_FORMAT = "vjepa_wam.text/1"
@@ -44,6 +44,11 @@ CONTEXT, TARGET, STATE_MEMBER, ACTIONS_MEMBER, MASK_MEMBER = (
     "mask.npy",
 )
 FP8_MAX = 448.0  # largest finite float8 e4m3fn
+
+
+def latent_members(chunk: int) -> tuple[str, ...]:
+    """The members every latent record has (the action chunk and its mask when the cache stores chunks)."""
+    return ("meta.json", CONTEXT, TARGET, STATE_MEMBER) + ((ACTIONS_MEMBER, MASK_MEMBER) if chunk else ())
 
 
 def latent_dir_name(encoder: str, contract_key: str, precision: str) -> str:
@@ -118,7 +123,9 @@ def load_latent_manifest(directory: str | Path) -> dict:
         raise FileNotFoundError(
             f"{path} not found: build the cache with `vjepa-wam-prep latents --root <root> --encoder ...`"
         )
-    return json.loads(path.read_text())
+    manifest = json.loads(path.read_text())
+    check_shard_entries(manifest, path, LATENT_FORMAT, "samples")
+    return manifest
 
 
 def check_encoder_identity(manifest: dict, directory: str | Path, expected: dict) -> None:

@@ -28,15 +28,17 @@ import json
 import os
 import re
 import tarfile
-import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
 EPISODE_FORMAT = "vjepa_wam.episodes/1"
 META, ACTIONS, STATE = "meta.json", "actions.npy", "state.npy"
+EPISODE_MEMBERS = (META, ACTIONS, STATE)  # every episode record has these (and one member per view)
+_TAR_BUFFER = 1 << 20  # read size of the streaming tar reader
 RESERVED_VIEW_NAMES = ("meta", "actions", "state")
 _KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 _VIEW_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
@@ -221,23 +223,36 @@ def encode_episode(episode: Episode, codec: str = "npy") -> list[tuple[str, byte
     return members
 
 
-def decode_episode(key: str, parts: dict[str, bytes], views: list[str] | None = None) -> Episode:
-    """Episode from its tar members (suffix -> bytes); ``views`` selects and orders the camera views."""
-    meta = json.loads(parts[META])
-    dec = frame_codec(meta["frame_codec"])
-    wanted = meta["views"] if views is None else views
-    missing = [v for v in wanted if f"{v}.{dec.suffix}" not in parts]
-    if missing:
-        raise ShardError(f"episode {key}: views {missing} missing (stored views: {meta['views']})")
-    return Episode(
-        episode_id=meta["episode_id"],
-        frames={v: dec.decode(parts[f"{v}.{dec.suffix}"]) for v in wanted},
-        actions=npy_load(parts[ACTIONS]),
-        state=npy_load(parts[STATE]),
-        instructions=list(meta["instructions"]),
-        fps=float(meta["fps"]),
-        source=meta.get("source", {}),
-    )
+def decode_episode(
+    key: str, parts: dict[str, bytes], views: list[str] | None = None, shard: str | Path = ""
+) -> Episode:
+    """Episode from its tar members (suffix -> bytes); ``views`` selects and orders the camera views.
+
+    A record that does not decode raises :class:`ShardError` naming ``shard``, the record and what is wrong.
+    """
+    where = f"shard {shard}: episode {key}" if shard else f"episode {key}"
+    try:
+        meta = json.loads(parts[META])
+        dec = frame_codec(meta["frame_codec"])
+        wanted = meta["views"] if views is None else views
+        missing = [v for v in wanted if f"{v}.{dec.suffix}" not in parts]
+        if missing:
+            raise ShardError(f"{where}: views {missing} missing (stored views: {meta['views']})")
+        return Episode(
+            episode_id=meta["episode_id"],
+            frames={v: dec.decode(parts[f"{v}.{dec.suffix}"]) for v in wanted},
+            actions=npy_load(parts[ACTIONS]),
+            state=npy_load(parts[STATE]),
+            instructions=list(meta["instructions"]),
+            fps=float(meta["fps"]),
+            source=meta.get("source", {}),
+        )
+    except ShardError:
+        raise
+    except KeyError as exc:
+        raise ShardError(f"{where}: {exc} missing (members: {sorted(parts)})") from exc
+    except ValueError as exc:  # a member that is not what its suffix says (npy header, JSON, video stream)
+        raise ShardError(f"{where}: {type(exc).__name__}: {exc}") from exc
 
 
 # -- deterministic tar writing --------------------------------------------------------------------------
@@ -253,13 +268,17 @@ def write_tar_atomic(path: str | Path, members: Iterator[tuple[str, bytes]] | li
     """Write members to ``path`` through ``path.tmp`` + os.replace; returns the shard's sha256."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as tar:
-        for name, data in members:
-            add_member(tar, name, data)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    digest = sha256_file(tmp)
-    os.replace(tmp, path)
+    try:
+        with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as tar:
+            for name, data in members:  # may raise: a bad source episode stops the shard
+                add_member(tar, name, data)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        digest = sha256_file(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # nothing half-written stays behind to block or confuse a re-run
+        raise
     return digest
 
 
@@ -271,77 +290,165 @@ def split_member(name: str) -> tuple[str, str]:
     return key, suffix
 
 
+class _HashingReader:
+    """Read-only file wrapper that feeds every byte read through it to sha256 (tar's stream mode reads in order)."""
+
+    def __init__(self, raw: BinaryIO) -> None:
+        self.raw, self.hash = raw, hashlib.sha256()
+
+    def read(self, size: int = -1) -> bytes:
+        data = self.raw.read(size)
+        self.hash.update(data)
+        return data
+
+    def hexdigest(self) -> str:
+        """sha256 of the whole file: hashes what the tar reader left unread (the end-of-archive padding)."""
+        while block := self.raw.read(1 << 20):
+            self.hash.update(block)
+        return self.hash.hexdigest()
+
+
+def checksum_problem(path: str | Path, actual: str, expected: str) -> str | None:
+    """The one message for a shard whose sha256 is not the manifest's (None when they agree)."""
+    if actual == expected:
+        return None
+    return (
+        f"shard {path} is corrupted: its sha256 is {actual[:12]}... but the manifest lists {expected[:12]}... (the "
+        "file changed after it was written). Re-copy it, or re-run the vjepa-wam-prep command that wrote it (it "
+        "rewrites shards that fail their checksum); skip_corrupt_shards=True (--skip-corrupt-shards) skips it instead"
+    )
+
+
+def verify_shard(path: str | Path, sha256: str) -> str | None:
+    """Reads the whole shard once: None if its sha256 is ``sha256``, else the problem (see :func:`checksum_problem`)."""
+    try:
+        return checksum_problem(path, sha256_file(path), sha256)
+    except OSError as exc:
+        return f"shard {path} cannot be read: {exc}"
+
+
+def _record(path: Path, key: str, parts: dict[str, bytes], require: Sequence[str]) -> tuple[str, dict[str, bytes]]:
+    missing = [m for m in require if m not in parts]
+    if missing:
+        raise ShardError(
+            f"shard {path}: record {key!r} has no {', '.join(missing)} (its members: "
+            f"{', '.join(f'{key}.{s}' for s in sorted(parts)) or 'none'}): not a shard written by vjepa-wam-prep"
+        )
+    return key, parts
+
+
+def _keep(keep: Callable[[dict], bool], path: Path, key: str, data: bytes) -> bool:
+    try:
+        return keep(json.loads(data))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ShardError(f"shard {path}: record {key!r}: {META} is not JSON ({exc})") from exc
+    except KeyError as exc:
+        raise ShardError(f"shard {path}: record {key!r}: {META} has no field {exc}") from exc
+
+
 def iter_records(
     path: str | Path,
     keep: Callable[[dict], bool] | None = None,
     expected: int | None = None,
-    skip_corrupt: bool = False,
+    sha256: str | None = None,
+    require: Sequence[str] = (META,),
 ) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Records (key, {suffix: bytes}) of one shard, in order.
+    """Records (key, {suffix: bytes}) of one shard, in order; any problem raises :class:`ShardError` naming the shard.
+
+    The file is read once, front to back; with ``sha256`` every byte is hashed on the way, and the last record is
+    yielded only after the whole file matched, so a consumer that keeps a shard's records until the end (stats,
+    latents) never keeps those of a corrupted shard.  (Records before the last are yielded as they are read: a
+    consumer that must not see any record of a corrupted shard calls :func:`verify_shard` first.)
 
     Args:
         path: the shard.
         keep: called with a record's decoded ``meta.json`` (its first member); records it rejects
-            are skipped without reading their other members.
+            are skipped without decoding their other members.
         expected: number of records the manifest lists for this shard; fewer means truncation.
-        skip_corrupt: warn and stop reading this shard instead of raising :class:`ShardError`.
+        sha256: the shard's checksum in the manifest.
+        require: member suffixes every record must have (``meta.json``; the consumer's arrays).
     """
-    path = str(path)
+    path = Path(path)
+    if not path.is_file():
+        raise ShardError(f"shard {path} (listed in the manifest) does not exist")
     count, key, parts, dropping = 0, None, {}, False
+    held: tuple[str, dict[str, bytes]] | None = None  # the previous record, yielded once the next one starts
     try:
-        with tarfile.open(path, "r:") as tar:
-            for info in tar:
-                k, suffix = split_member(info.name)
-                if k != key:
-                    if key is not None and not dropping:
-                        yield key, parts
-                    if key is not None:
-                        count += 1
-                    key, parts, dropping = k, {}, False
-                if dropping or not info.isfile():
-                    continue
-                data = tar.extractfile(info).read()
-                if len(data) != info.size:
-                    raise tarfile.ReadError(f"member {info.name} has {len(data)} of {info.size} bytes")
-                if suffix == META and keep is not None and not keep(json.loads(data)):
-                    dropping = True
-                    continue
-                parts[suffix] = data
+        with open(path, "rb") as raw:
+            reader = _HashingReader(raw)
+            with tarfile.open(fileobj=reader, mode="r|", bufsize=_TAR_BUFFER) as tar:
+                for info in tar:
+                    if not info.isfile():
+                        continue
+                    k, suffix = split_member(info.name)
+                    if k != key:
+                        if key is not None:
+                            count += 1
+                            if held is not None:
+                                yield held
+                            held = None if dropping else _record(path, key, parts, require)
+                        key, parts, dropping = k, {}, False
+                    if dropping:
+                        continue
+                    data = tar.extractfile(info).read()
+                    if suffix == META and keep is not None and not _keep(keep, path, k, data):
+                        dropping = True
+                        continue
+                    parts[suffix] = data
             if key is not None:
                 count += 1
-                if not dropping:
-                    yield key, parts
-    except (tarfile.TarError, EOFError, OSError, json.JSONDecodeError) as exc:
-        msg = f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}"
-        if not skip_corrupt:
-            raise ShardError(msg) from exc
-        warnings.warn(msg + " (skipped)", stacklevel=2)
-        return
+                if held is not None:
+                    yield held
+                held = None if dropping else _record(path, key, parts, require)
+            problem = None if sha256 is None else checksum_problem(path, reader.hexdigest(), sha256)
+    except (tarfile.TarError, EOFError, OSError) as exc:
+        raise ShardError(f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}{_changed(path, sha256)}")
+    except ShardError as exc:
+        raise ShardError(f"{exc}{_changed(path, sha256)}") from exc
+    if problem:
+        raise ShardError(problem)
     if expected is not None and count != expected:
-        msg = f"truncated shard {path}: {count} records read, the manifest lists {expected}"
-        if not skip_corrupt:
-            raise ShardError(msg)
-        warnings.warn(msg + " (skipped the rest)", stacklevel=2)
+        raise ShardError(f"truncated shard {path}: {count} records read, the manifest lists {expected}")
+    if held is not None:
+        yield held
+
+
+def _changed(path: Path, sha256: str | None) -> str:
+    """Whether a shard that failed to read still is the file its manifest lists (a foreign tar, or a damaged one)."""
+    if sha256 is None:
+        return ""
+    if verify_shard(path, sha256) is None:
+        return " (the file matches the manifest's sha256: it was listed like this)"
+    return " (the file also fails the manifest's sha256: it changed after it was written)"
 
 
 def load_manifest(root: str | Path, name: str = "manifest.json") -> dict:
+    """An episode manifest, checked to be one (format, and every shard's path, sha256 and episode count)."""
     path = Path(root) / name
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: expected a manifest written by vjepa-wam-prep")
-    return json.loads(path.read_text())
+    manifest = json.loads(path.read_text())
+    check_shard_entries(manifest, path, EPISODE_FORMAT, "episodes")
+    return manifest
+
+
+def check_shard_entries(manifest: dict, path: Path, fmt: str, count_key: str) -> None:
+    """Raise naming the manifest when it is not of format ``fmt`` or a shard entry lacks path, sha256 or count."""
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise ValueError(f"{path}: format {found!r}, expected {fmt!r}: not a manifest written by vjepa-wam-prep")
+    for i, shard in enumerate(manifest.get("shards") or []):
+        missing = [k for k in ("path", "sha256", count_key) if k not in shard]
+        if missing:
+            raise ValueError(f"{path}: shards[{i}] has no {missing}: rewrite it with vjepa-wam-prep")
 
 
 def iter_episodes(
-    root: str | Path,
-    views: list[str] | None = None,
-    keep: Callable[[dict], bool] | None = None,
-    skip_corrupt: bool = False,
+    root: str | Path, views: list[str] | None = None, keep: Callable[[dict], bool] | None = None
 ) -> Iterator[Episode]:
-    """Every episode of a converted dataset, in manifest order."""
+    """Every episode of a converted dataset, in manifest order (each shard checked against its sha256)."""
     root = Path(root)
     for shard in load_manifest(root)["shards"]:
-        for key, parts in iter_records(root / shard["path"], keep, shard["episodes"], skip_corrupt):
-            try:
-                yield decode_episode(key, parts, views)
-            except (KeyError, ValueError) as exc:
-                raise ShardError(f"shard {root / shard['path']}: episode {key}: {exc}") from exc
+        path = root / shard["path"]
+        for key, parts in iter_records(path, keep, shard["episodes"], shard["sha256"], EPISODE_MEMBERS):
+            yield decode_episode(key, parts, views, shard=path)

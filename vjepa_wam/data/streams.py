@@ -2,8 +2,10 @@
 
 One :class:`SampleStream` per split.  Shards are listed with WebDataset (``SimpleShardList`` for a
 finite epoch, ``ResampledShards`` for a resampled one), split by node (rank) and by dataloader worker,
-read record by record (a corrupted or truncated shard raises naming it, or is skipped with a warning),
-turned into samples, shuffled through a buffer and batched in the worker.
+read record by record and checked against the manifest's sha256 as they stream (a corrupted, truncated or
+foreign shard raises naming it; with ``skip_corrupt`` each shard is verified before its first record is read,
+and one that fails is skipped with a warning), turned into samples, shuffled through a buffer and batched in
+the worker.
 
 * finite mode (``nbatches=None``): every sample of this rank's shards exactly once per epoch (rank r
   takes shards r, r + world, ...; worker w of those every W-th); with ``shard_shuffle`` the shard list is
@@ -38,7 +40,15 @@ from vjepa_wam import constants as K
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.normalization import Normalizer
 from vjepa_wam.data.samples import SampleSpec, augment_clip, choose_instruction, clip_video, low_dim_sample
-from vjepa_wam.data.shards import decode_episode, iter_records, npy_load
+from vjepa_wam.data.shards import (
+    EPISODE_MEMBERS,
+    META,
+    ShardError,
+    decode_episode,
+    iter_records,
+    npy_load,
+    verify_shard,
+)
 
 
 @dataclass
@@ -46,7 +56,7 @@ class StreamConfig:
     """Everything a worker needs to produce batches (picklable).
 
     Args:
-        shards: (path, expected record count) per shard, in manifest order.
+        shards: (path, expected record count, sha256) per shard, in manifest order.
         mode: ``online`` (episode shards -> VIDEO) or ``cached`` (latent shards -> latents).
         spec: sample geometry.
         views: camera views in model order.
@@ -59,13 +69,14 @@ class StreamConfig:
         rank / world_size: this process's DDP rank and the world size.
         keep_episode: predicate on episode ids (train / validation split).
         augment: DROID crop + rotation (online mode only).
-        skip_corrupt: warn and skip unreadable shards instead of raising.
+        skip_corrupt: verify each shard before reading it and warn and skip one that fails its checksum or cannot be
+            read, instead of raising.
         latent_codec: precision name of the cached latents.
         workers: dataloader workers (a resampled epoch has ``nbatches * max(1, workers)`` batches per rank).
         shard_shuffle: finite mode: permute the shard order each epoch (training); False keeps manifest order.
     """
 
-    shards: list[tuple[str, int]]
+    shards: list[tuple[str, int, str]]
     mode: str
     spec: SampleSpec
     views: list[str]
@@ -157,7 +168,7 @@ class SampleStream(IterableDataset):
     # -- stages -----------------------------------------------------------------------------------
     def _shard_urls(self) -> Iterator[str]:
         cfg = self.cfg
-        urls = [p for p, _ in cfg.shards]
+        urls = [p for p, _, _ in cfg.shards]
         if cfg.nbatches is not None:  # resampled: each (rank, worker) draws its own sequence
             if len(urls) >= cfg.world_size:  # split by node first, so ranks read disjoint shards
                 urls = urls[cfg.rank :: cfg.world_size]
@@ -174,26 +185,41 @@ class SampleStream(IterableDataset):
         by_node = itertools.islice(listed, cfg.rank, None, cfg.world_size)
         yield from (s["url"] for s in wds.split_by_worker({"url": u} for u in by_node))
 
-    def _records(self) -> Iterator[tuple[str, dict[str, bytes]]]:
-        expected = dict(self.cfg.shards)
+    def _records(self) -> Iterator[tuple[str, str, dict[str, bytes]]]:
+        """(shard, key, members) of every record of this pass's shards that the split keeps."""
+        listed = {path: (count, sha256) for path, count, sha256 in self.cfg.shards}
         keep = self.cfg.keep_episode or KeepAll()
         empty_draws = 0  # a resampled stream over shards that hold nothing for this split would never end
         for url in self._shard_urls():
             count = 0
-            for record in iter_records(url, lambda m: keep(m["episode_id"]), expected[url], self.cfg.skip_corrupt):
+            for key, parts in self._shard_records(url, *listed[url], lambda m: keep(m["episode_id"])):
                 count += 1
-                yield record
+                yield url, key, parts
             empty_draws = 0 if count else empty_draws + 1
-            if empty_draws > 10 * len(expected) + 10:
+            if empty_draws > 10 * len(listed) + 10:
                 raise ValueError(
-                    f"no samples for this split in {len(expected)} shards (e.g. {url}): check val_fraction"
+                    f"no samples for this split in {len(listed)} shards (e.g. {url}): check val_fraction"
                 )
+
+    def _shard_records(self, url: str, expected: int, sha256: str, keep: Callable[[dict], bool]) -> Iterator:
+        require = EPISODE_MEMBERS if self.cfg.mode == "online" else lc.latent_members(self.cfg.spec.chunk)
+        if not self.cfg.skip_corrupt:  # hashed as it streams: a mismatch raises at the end of the shard
+            yield from iter_records(url, keep, expected, sha256, require)
+            return
+        problem = verify_shard(url, sha256)  # read once before any record, so a corrupt shard is skipped whole
+        if problem is not None:
+            warnings.warn(f"{problem} (skipped)", stacklevel=2)
+            return
+        try:
+            yield from iter_records(url, keep, expected, None, require)
+        except ShardError as exc:  # intact bytes that are not a shard of this kind: keep what was read
+            warnings.warn(f"{exc} (skipped the rest of this shard)", stacklevel=2)
 
     def _online_samples(self) -> Iterator[dict]:
         cfg = self.cfg
         refs = (
             (ep, t)
-            for ep in (decode_episode(k, parts, cfg.views) for k, parts in self._records())
+            for ep in (decode_episode(k, parts, cfg.views, shard=url) for url, k, parts in self._records())
             for t in cfg.spec.decision_steps(ep.length)
         )
         aug_rng = self._rng(2)
@@ -207,19 +233,22 @@ class SampleStream(IterableDataset):
         cfg = self.cfg
         codec = lc.latent_codec(cfg.latent_codec)
         stride = cfg.spec.decision_stride
-        records = ((json.loads(p["meta.json"]), p) for _, p in self._records())
-        records = ((m, p) for m, p in records if m["t"] % stride == 0)
-        for meta, parts in buffer_shuffle(records, cfg.shuffle_buffer, self._rng(1)):
-            sample = {
-                K.SAMPLE_ID: meta["sample_id"],
-                K.INSTRUCTION: choose_instruction(meta["instructions"], cfg.seed, meta["sample_id"]),
-                K.STATE: npy_load(parts[lc.STATE_MEMBER]),
-                K.CONTEXT_LATENTS: codec.decode(parts[lc.CONTEXT], meta["scales"]["context"]),
-                K.TARGET_LATENTS: codec.decode(parts[lc.TARGET], meta["scales"]["target"]),
-            }
-            if cfg.spec.chunk:
-                sample[K.ACTIONS] = npy_load(parts[lc.ACTIONS_MEMBER])[: cfg.spec.chunk]
-                sample[K.ACTION_MASK] = npy_load(parts[lc.MASK_MEMBER])[: cfg.spec.chunk]
+        records = ((url, k, json.loads(p[META]), p) for url, k, p in self._records())
+        records = (r for r in records if r[2]["t"] % stride == 0)
+        for url, key, meta, parts in buffer_shuffle(records, cfg.shuffle_buffer, self._rng(1)):
+            try:
+                sample = {
+                    K.SAMPLE_ID: meta["sample_id"],
+                    K.INSTRUCTION: choose_instruction(meta["instructions"], cfg.seed, meta["sample_id"]),
+                    K.STATE: npy_load(parts[lc.STATE_MEMBER]),
+                    K.CONTEXT_LATENTS: codec.decode(parts[lc.CONTEXT], meta["scales"]["context"]),
+                    K.TARGET_LATENTS: codec.decode(parts[lc.TARGET], meta["scales"]["target"]),
+                }
+                if cfg.spec.chunk:
+                    sample[K.ACTIONS] = npy_load(parts[lc.ACTIONS_MEMBER])[: cfg.spec.chunk]
+                    sample[K.ACTION_MASK] = npy_load(parts[lc.MASK_MEMBER])[: cfg.spec.chunk]
+            except (KeyError, ValueError) as exc:
+                raise ShardError(f"shard {url}: record {key!r}: {type(exc).__name__}: {exc}") from exc
             yield sample
 
     def collate(self, samples: list[dict]) -> dict:
@@ -283,5 +312,6 @@ class EpochLoader(DataLoader):
         return iterator
 
 
-def shard_list(root: Path, manifest: dict, count_key: str) -> list[tuple[str, int]]:
-    return [(str(root / s["path"]), int(s[count_key])) for s in manifest["shards"]]
+def shard_list(root: Path, manifest: dict, count_key: str) -> list[tuple[str, int, str]]:
+    """(path, record count, sha256) of every shard a manifest lists."""
+    return [(str(root / s["path"]), int(s[count_key]), s["sha256"]) for s in manifest["shards"]]
