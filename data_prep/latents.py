@@ -34,9 +34,9 @@ from vjepa_wam.data.shards import (
     load_manifest,
     npy_bytes,
     sha256_file,
-    write_json_atomic,
     write_tar_atomic,
 )
+from vjepa_wam.io import write_json_atomic
 
 SHARD_PATTERN = "latents-{:06d}.tar"
 

@@ -24,8 +24,8 @@ from vjepa_wam.data.shards import (
     iter_records,
     load_manifest,
     npy_load,
-    write_json_atomic,
 )
+from vjepa_wam.io import write_json_atomic
 
 STATS_FILE = "stats.json"
 
