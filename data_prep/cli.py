@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from vjepa_wam.data.samples import CLIP_OFFSETS_LIBERO, SampleSpec
 
 
-def _convert(source, args: argparse.Namespace) -> None:
+def _convert(source, args: argparse.Namespace) -> dict:
     """Writes ``source`` with the options of :func:`_add_conversion_args` and reports what was written."""
     from data_prep.shards import write_dataset
 
@@ -27,15 +27,29 @@ def _convert(source, args: argparse.Namespace) -> None:
         shuffle_seed=args.shuffle_seed,
     )
     print(
-        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} shards to {args.out}"
+        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} "
+        f"shards to {args.out}"
     )
+    return m
+
+
+def _note_paper_set(manifest: dict) -> None:
+    from data_prep.libero_hdf5 import paper_set_note
+
+    note = paper_set_note(manifest)
+    if note:
+        print(note, file=sys.stderr)
 
 
 def _libero_hdf5(args: argparse.Namespace) -> None:
     from data_prep.libero_hdf5 import LiberoHDF5Source
 
-    source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps)
-    _convert(source, args)
+    source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps, frame_alignment=args.frame_alignment)
+    manifest = _convert(source, args)
+    prompts = manifest["source"]["prompts"]
+    print(f"prompts: {prompts['benchmark_files']} files from LIBERO's benchmark task.language, "
+          f"{prompts['bddl_text_files']} from their problem_info (no benchmark task)")
+    _note_paper_set(manifest)
 
 
 def _lerobot(args: argparse.Namespace) -> None:
@@ -51,7 +65,9 @@ def _lerobot(args: argparse.Namespace) -> None:
         fps_rtol=args.fps_rtol,
         fps=args.fps,
     )
-    _convert(source, args)
+    manifest = _convert(source, args)
+    if args.preset == "libero":
+        _note_paper_set(manifest)
 
 
 def _stats(args: argparse.Namespace) -> None:
@@ -121,12 +137,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_libero_hdf5(sub) -> None:
-    p = sub.add_parser("libero-hdf5", help="convert original LIBERO HDF5 demonstrations to episode shards")
+    p = sub.add_parser("libero-hdf5", help="convert LIBERO HDF5 demonstrations to episode shards")
     p.add_argument("--src", required=True, help="a LIBERO *.hdf5 file or a directory searched recursively")
     p.add_argument(
         "--views", nargs="+", default=["agentview_rgb", "eye_in_hand_rgb"], help="obs image keys, in model order"
     )
     p.add_argument("--fps", type=float, default=20.0, help="control rate in Hz (LIBERO: 20)")
+    p.add_argument(
+        "--frame-alignment", choices=("auto", "observation_after_action", "observation_before_action"), default="auto",
+        help="how the files store each observation relative to its action; auto: measured per file from "
+        "obs/joint_states and data/demo_i/states (LIBERO's own files: after, shifted by one step on conversion)",
+    )
     _add_conversion_args(p)
     p.set_defaults(func=_libero_hdf5)
 

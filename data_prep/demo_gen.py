@@ -4,7 +4,7 @@ One HDF5 file per instruction (``reach_the_red_cube_demo.hdf5``, ``reach_the_gre
 ``vjepa-wam-prep libero-hdf5`` ingests them like LIBERO.  Per file::
 
     data                      attrs: problem_info (JSON, language_instruction), env_name, env_args (JSON),
-                                     num_demos, total, fps, image_orientation
+                                     num_demos, total, fps, image_orientation, frame_alignment
     data/demo_i               attrs: num_samples, seed
     data/demo_i/actions       (T, 7) float64   OSC_POSE delta actions of the expert
     data/demo_i/obs/agentview_rgb     (T, H, W, 3) uint8   [eye_in_hand_rgb with the wrist view]
@@ -13,7 +13,8 @@ One HDF5 file per instruction (``reach_the_red_cube_demo.hdf5``, ``reach_the_gre
     data/demo_i/obs/joint_states      (T, 7) float64  arm joint positions
     data/demo_i/dones, rewards        (T,)
 
-Observation t precedes action t (LIBERO's convention).  Images are stored exactly as the policy sees them
+Observation t precedes action t (``frame_alignment = "observation_before_action"``: the observation the expert
+chose action t from; LIBERO's own files store the observation after each action instead).  Images are stored exactly as the policy sees them
 in the simulator (upright, ``image_orientation = "as_observed"``), unlike LIBERO's own files which are upside
 down.  Demonstration seeds are ``seed, seed + 1, ...``; evaluation seeds start at
 ``vjepa_wam.sim.demo.EVAL_SEED_OFFSET``, so no evaluation scene is a training scene.  Episodes whose expert
@@ -109,6 +110,7 @@ def _write_file(path: Path, instruction: str, demos: list[dict[str, Any]], env_a
         data.attrs["env_args"] = json.dumps(env_args)
         data.attrs["fps"] = 20
         data.attrs["image_orientation"] = "as_observed"
+        data.attrs["frame_alignment"] = "observation_before_action"  # no MuJoCo states to tell it by
         data.attrs["num_demos"] = len(demos)
         data.attrs["total"] = int(sum(len(d["actions"]) for d in demos))
         for index, demo in enumerate(demos):

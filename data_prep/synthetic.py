@@ -1,6 +1,6 @@
 """Tiny synthetic datasets in the exact real on-disk layouts (tests, docs, the demo).
 
-* :func:`write_libero_hdf5`: an original-LIBERO demo file (``data/demo_i/obs/...``, ``actions``, the
+* :func:`write_libero_hdf5`: a LIBERO demo file (``data/demo_i/obs/...``, ``actions``, ``states``, the
   ``problem_info`` JSON attribute on ``data``).
 * :func:`write_lerobot_dataset`: a LeRobot dataset in format v2.1 (one parquet + one MP4 per episode,
   ``meta/*.jsonl``) or v3.0 (many episodes per parquet / MP4 file, ``meta/tasks.parquet`` and
@@ -75,25 +75,40 @@ def write_libero_hdf5(
     image_size: int = 32,
     instruction: str = "put the black bowl on the plate",
     seed: int = 0,
+    alignment: str = "observation_before_action",
+    bddl_file: str | None = None,
+    regenerated: bool = False,
 ) -> Path:
-    """Write an original-LIBERO demo file (images upside down as in LIBERO; float64 low-dim, as LIBERO)."""
+    """Write a LIBERO demo file (images upside down as in LIBERO; float64 low-dim, as LIBERO).
+
+    ``data/demo_i/states`` holds the MuJoCo state before each action ([time, qpos, qvel]; qpos[0:7] the arm) and
+    ``obs/joint_states`` the arm joints of the stored observation, so a reader can tell the frame alignment:
+    ``observation_after_action`` as LIBERO's own files (``scripts/create_dataset.py`` records the observation
+    returned by each ``env.step(action)``), ``observation_before_action`` as the regenerated sets.  ``regenerated``
+    writes no ``data`` attributes at all (no ``problem_info``), as the 256 px no-op-filtered regeneration does.
+    ``bddl_file`` names the task's BDDL file (default: the file's name less ``_demo.hdf5``, as LIBERO's).
+    """
     import h5py
 
+    if alignment not in ("observation_after_action", "observation_before_action"):
+        raise ValueError(f"unknown alignment {alignment!r}")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
-        problem = {
-            "problem_name": "libero_tabletop_manipulation",
-            "domain_name": "robosuite",
-            "language_instruction": instruction,
-        }
-        data.attrs["problem_info"] = json.dumps(problem)
-        data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Tabletop_Manipulation", "env_kwargs": {}})
-        data.attrs["bddl_file_name"] = f"libero/bddl_files/{instruction.replace(' ', '_')}.bddl"
-        data.attrs["macros_image_convention"] = "opengl"
-        data.attrs["total"] = n_demos * T
+        if not regenerated:
+            problem = {
+                "problem_name": "libero_tabletop_manipulation",
+                "domain_name": "robosuite",
+                "language_instruction": instruction,
+            }
+            data.attrs["problem_info"] = json.dumps(problem)
+            data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Tabletop_Manipulation", "env_kwargs": {}})
+            task = path.stem.removesuffix("_demo")  # LIBERO names its files after the task's BDDL file
+            data.attrs["bddl_file_name"] = bddl_file or f"libero/libero/bddl_files/{task}.bddl"
+            data.attrs["macros_image_convention"] = "opengl"
+            data.attrs["total"] = n_demos * T
         for i in range(n_demos):
             demo = data.create_group(f"demo_{i}")
             demo.attrs["num_samples"] = T
@@ -104,11 +119,13 @@ def write_libero_hdf5(
             ee = _trajectory(rng, T, 6)
             obs["ee_pos"], obs["ee_ori"], obs["ee_states"] = ee[:, :3], ee[:, 3:], ee
             obs["gripper_states"] = np.abs(_trajectory(rng, T, 2)) * 0.04
-            obs["joint_states"] = _trajectory(rng, T, 7)
+            joints = _trajectory(rng, T + 1, 7)  # arm joints before action t: joints[t]; after it: joints[t + 1]
+            after = alignment == "observation_after_action"
+            obs["joint_states"] = joints[1:] if after else joints[:-1]
+            demo["states"] = np.concatenate([0.05 * np.arange(T)[:, None], joints[:-1], rng.normal(size=(T, 12))], 1)
             demo["actions"] = np.concatenate([rng.uniform(-1, 1, (T, 6)), np.sign(rng.normal(size=(T, 1)))], 1)
             demo["rewards"] = np.zeros(T, dtype=np.uint8)
             demo["dones"] = np.eye(1, T, T - 1, dtype=np.uint8)[0]
-            demo["states"] = rng.normal(size=(T, 20))
             demo["robot_states"] = rng.normal(size=(T, 9))
     return path
 

@@ -145,3 +145,12 @@ def test_gr1_preset_slices_modality(tmp_path):
     (src / "meta/modality.json").unlink()
     with pytest.raises(FileNotFoundError, match="modality.json"):
         LeRobotSource(src, preset="gr1")
+
+
+def test_a_libero_port_other_than_the_paper_set_is_reported(tmp_path, capsys):
+    src = write_lerobot_dataset(tmp_path / "src", LeRobotSpec(n_episodes=2, T=8, image_size=32))
+    assert main(["lerobot", "--src", str(src), "--out", str(tmp_path / "out"), "--preset", "libero"]) == 0
+    assert "note: this LIBERO conversion holds 2 episodes (all suites 2) at 32x32 px; the paper trained on the 1,693-" \
+        in capsys.readouterr().err
+    assert main(["lerobot", "--src", str(src), "--out", str(tmp_path / "plain")]) == 0
+    assert "note:" not in capsys.readouterr().err  # not converted as LIBERO

@@ -19,7 +19,10 @@ writes one (idempotently, under the user cache) before ``libero`` is imported.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import importlib.util
+import io
 import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -129,6 +132,37 @@ def import_libero() -> Any:
     # a hub download; its module-level cache is the one hook that points it at the configured tree.
     libero_root._assets_path_cache = config["assets"]
     return libero_root
+
+
+@dataclass(frozen=True)
+class BenchmarkTask:
+    """One task of LIBERO's benchmark: its suite, index in the suite (task order 0) and ``task.language``."""
+
+    suite: str
+    task_id: int
+    language: str
+
+
+@functools.lru_cache(maxsize=1)
+def benchmark_tasks() -> dict[str, BenchmarkTask]:
+    """Every task of LIBERO's benchmark by name (its BDDL file's stem, also the stem of its ``*_demo.hdf5``).
+
+    ``language`` is the prompt rollouts send (:class:`LiberoEnv` reads ``task.language`` the same way); it is
+    derived from the task name and differs from the BDDL file's ``(:language ...)`` text for most LIBERO-Spatial
+    and -Object tasks ("pick up the black bowl ..." vs "Pick the akita black bowl ...").
+    """
+    import_libero()
+    from libero.libero import benchmark
+
+    tasks: dict[str, BenchmarkTask] = {}
+    with contextlib.redirect_stdout(io.StringIO()):  # LIBERO prints the task order of every suite it builds
+        suites = benchmark.get_benchmark_dict()
+        for suite in (*LIBERO_SUITES, "libero_90"):
+            listed = suites[suite]()
+            for task_id in range(listed.n_tasks):
+                task = listed.get_task(task_id)
+                tasks.setdefault(task.name, BenchmarkTask(suite, task_id, " ".join(task.language.split())))
+    return tasks
 
 
 class LiberoEnv(SimEnv):
