@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 import lightning as L
 import numpy as np
 import torch
@@ -72,3 +74,46 @@ def test_callback_logs_success_scalars_and_writes_results(tmp_path):
     assert events.Scalars("rollout/success")[-1].value == results["success_rate"]
     assert any(tag.startswith("rollout/video/demo/red") for tag in events.Tags()["images"])
     assert module.policies[0].requests >= 2
+
+
+class CrashingDescendPolicy(DescendPolicy):
+    """Kills the simulator worker at every request of the red episode (so every attempt of it is lost)."""
+
+    def act(self, requests):
+        import os
+        import signal
+
+        import psutil
+
+        for request in requests:
+            if request.episode_id.startswith("demo/red/"):
+                for child in psutil.Process().children():
+                    os.kill(child.pid, signal.SIGKILL)
+        return super().act(requests)
+
+
+class FramesDataModule(L.LightningDataModule):
+    """A datamodule whose manifest says its frames are 32 x 32 (the demo renders 64 px)."""
+
+    manifest = {"keys": {"frames": {"agentview": {"shape": [None, 32, 32, 3], "dtype": "uint8"}}}}
+
+    def val_dataloader(self):
+        return DataLoader(TensorDataset(torch.randn(2, 2)), batch_size=2)
+
+
+def test_lost_episodes_are_logged_apart_and_other_render_sizes_warned_about(tmp_path):
+    module = TinyModule()
+    module.rollout_policy = lambda noise_seed=0: CrashingDescendPolicy()
+    callback = RolloutEvaluation(suite="demo", env_kwargs={"max_steps": 8}, episodes_per_task=1, num_workers=1,
+                                 video_episodes=0, timeout_s=120, retries=0)
+    trainer = L.Trainer(logger=TensorBoardLogger(tmp_path, name="run"), callbacks=[callback],
+                        enable_progress_bar=False, enable_model_summary=False, accelerator="cpu")
+    with pytest.warns(UserWarning, match="agentview renders 64x64 px, the training data holds 32x32 px"):
+        trainer.validate(module, datamodule=FramesDataModule())
+    results = json.loads((tmp_path / "run" / "version_0" / "rollouts" / "0" / "results.json").read_text())
+    assert results["lost"] == 1 and results["tables"]["pooled"]["episodes"] == 1
+    assert callback.last_summary.lost == 1
+    events = EventAccumulator(str(tmp_path / "run" / "version_0"), size_guidance={"scalars": 0})
+    events.Reload()
+    assert events.Scalars("rollout/lost")[-1].value == 1.0
+    assert "rollout/demo/red/success" not in events.Tags()["scalars"]  # its only episode was lost: no outcome

@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import time
+import warnings
 
 import numpy as np
 import psutil
@@ -49,15 +50,34 @@ class KillingPolicy(ConstantPolicy):
         return super().act(requests)
 
 
-def test_killed_worker_fails_its_episode_and_is_replaced(tmp_path):
+def test_a_killed_worker_is_replaced_and_its_episode_run_again(tmp_path):
     episodes = CountingEnv.episodes(tasks=["a"], episodes_per_task=4)
     summary = run_evaluation(TARGET, {}, episodes, KillingPolicy("count/a/001"), num_workers=1,
                              out_jsonl=tmp_path / "r.jsonl", timeout_s=60)
     by_id = {r["episode_id"]: r for r in summary.records}
-    assert not by_id["count/a/001"]["success"]
-    assert "worker crashed" in by_id["count/a/001"]["failure_reason"] and "-9" in by_id["count/a/001"]["failure_reason"]
+    retried = by_id["count/a/001"]
+    assert not retried["lost"] and retried["failure_reason"] == "max_steps"  # the policy's outcome, second attempt
+    (crash,) = retried["infra_failures"]
+    assert "worker crashed" in crash and "-9" in crash
     assert by_id["count/a/002"]["success"] and by_id["count/a/003"]["failure_reason"] == "max_steps"  # recovered
-    assert len(summary.records) == 4
+    assert len(summary.records) == 4 and summary.lost == 0 and summary.success_rate == 0.5
+
+
+def test_an_episode_lost_on_every_attempt_is_reported_apart_from_policy_failures(tmp_path):
+    episodes = CountingEnv.episodes(tasks=["a"], episodes_per_task=4)
+    summary = run_evaluation(TARGET, {}, episodes, KillingPolicy("count/a/002"), num_workers=1,
+                             out_jsonl=tmp_path / "r.jsonl", timeout_s=60, retries=0)
+    lost = {r["episode_id"]: r for r in summary.records}["count/a/002"]
+    assert lost["lost"] and not lost["success"] and "worker crashed" in lost["failure_reason"]
+    pooled = summary.tables["pooled"]
+    assert pooled == {"episodes": 3, "successes": 1, "success_rate": 1 / 3, "lost": 1, "task_mean": 1 / 3}
+    assert summary.tables["per_task"]["count/a"]["lost"] == 1 and summary.success_rate == 1 / 3  # not 1 / 4
+    assert summary.tables["per_category"]["even"] == {"episodes": 1, "successes": 1, "success_rate": 1.0, "lost": 1}
+    # resumed: the lost episode is run again (the policy no longer kills), not counted as a failure
+    resumed = run_evaluation(TARGET, {}, episodes, ConstantPolicy(), num_workers=1, out_jsonl=tmp_path / "r.jsonl")
+    again = {r["episode_id"]: r for r in resumed.records}["count/a/002"]
+    assert not again["lost"] and again["success"] and resumed.lost == 0 and resumed.success_rate == 0.5
+    assert len(read_results(tmp_path / "r.jsonl")) == 5  # one new record: the other three were kept
 
 
 def test_hung_worker_times_out_and_env_errors_fail_only_their_episode(tmp_path):
@@ -65,9 +85,22 @@ def test_hung_worker_times_out_and_env_errors_fail_only_their_episode(tmp_path):
     summary = run_evaluation(TARGET, {"hang_seed": 1, "error_seed": 2}, episodes, ConstantPolicy(), num_workers=1,
                              out_jsonl=tmp_path / "r.jsonl", timeout_s=4.0)
     by_id = {r["episode_id"]: r for r in summary.records}
-    assert by_id["count/a/001"]["failure_reason"] == "timeout: no reply within 4s"
+    assert by_id["count/a/001"]["failure_reason"] == "timeout: no reply within 4s" and by_id["count/a/001"]["lost"]
+    assert by_id["count/a/001"]["infra_failures"] == ["timeout: no reply within 4s"] * 2  # tried twice
     assert by_id["count/a/002"]["failure_reason"] == "episode error: RuntimeError: simulated physics blow-up"
+    assert not by_id["count/a/002"]["lost"]  # the simulator raised on the policy's action: a policy outcome
     assert by_id["count/a/000"]["success"] and by_id["count/a/003"]["failure_reason"] == "max_steps"
+    assert summary.tables["pooled"]["episodes"] == 3 and summary.lost == 1
+
+
+def test_a_simulator_that_cannot_be_built_loses_its_episodes(tmp_path):
+    summary = run_evaluation(TARGET, {"no_such_option": 1}, CountingEnv.episodes(tasks=["a"], episodes_per_task=2),
+                             ConstantPolicy(), num_workers=1, out_jsonl=tmp_path / "r.jsonl", timeout_s=60)
+    assert summary.lost == 2 and summary.tables["pooled"]["episodes"] == 0
+    for record in summary.records:
+        assert record["failure_reason"].startswith("simulator not built: TypeError") and len(record["infra_failures"]) == 2
+    with pytest.raises(ValueError, match="retries=-1"):
+        run_evaluation(TARGET, {}, [], ConstantPolicy(), out_jsonl=tmp_path / "x.jsonl", retries=-1)
 
 
 def test_resume_skips_finished_episodes_and_repairs_a_torn_line(tmp_path):
@@ -109,7 +142,8 @@ def test_summarize_macro_and_pooled_differ_with_unequal_tasks():
 def test_cli_run_and_merge(tmp_path):
     out = tmp_path / "cli.jsonl"
     tables = main(["run", "--suite", TARGET, "--policy", f"{ConstantPolicy.__module__}:make_policy",
-                   "--tasks", "a", "--episodes-per-task", "4", "--shard", "1/2", "--out", str(out)])
+                   "--tasks", "a", "--episodes-per-task", "4", "--shard", "1/2", "--out", str(out), "--retries", "0"])
+    assert tables["pooled"]["lost"] == 0
     assert tables["pooled"]["episodes"] == 2
     assert sorted(r["episode_id"] for r in read_results(out)) == ["count/a/002", "count/a/003"]
     assert json.loads(out.with_suffix(".tables.json").read_text()) == tables
@@ -129,3 +163,15 @@ def test_a_policy_error_propagates_and_workers_exit_promptly(tmp_path):
                        out_jsonl=tmp_path / "r.jsonl")
     assert time.monotonic() - start < 20  # no worker left waiting for actions until the close timeout
     assert not psutil.Process().children()
+
+
+def test_renders_of_another_size_than_the_training_data_are_warned_about(tmp_path):
+    episodes = CountingEnv.episodes(tasks=["a"], episodes_per_task=1)
+    with pytest.warns(UserWarning, match=r"rollout frames are not the training data's size \(cam renders 8x8 px, "
+                                         r"the training data holds 16x16 px\).*env_kwargs image_size"):
+        run_evaluation(TARGET, {}, episodes, ConstantPolicy(), out_jsonl=tmp_path / "a.jsonl",
+                       train_frames={"cam": (16, 16)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        run_evaluation(TARGET, {"image_size": 16}, episodes, ConstantPolicy(), out_jsonl=tmp_path / "b.jsonl",
+                       train_frames={"cam": (16, 16), "other_view": (4, 4)})

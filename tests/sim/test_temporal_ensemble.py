@@ -57,5 +57,37 @@ def test_bad_settings_are_refused():
         TemporalEnsemble(Scripted([]), exec_steps=0)
     with pytest.raises(ValueError, match="a chunk of 2 actions for exec_steps 4"):
         TemporalEnsemble(Scripted([np.zeros((2, 7))]), exec_steps=4).act([request("e")])
-    with pytest.raises(ValueError, match="needs env_kwargs.exec_steps"):
-        RolloutEvaluation(suite="demo", temporal_ensemble=0.1)
+
+
+class _Module:
+    def rollout_policy(self, noise_seed=0):
+        return Scripted([])
+
+
+def test_the_callback_takes_exec_steps_from_the_simulators_spec(tmp_path):
+    callback = RolloutEvaluation(suite="demo", env_kwargs={"max_steps": 12}, temporal_ensemble=0.1)
+    policy = callback.policy(_Module(), out_dir=tmp_path)  # no env_kwargs.exec_steps: the demo env's default
+    assert isinstance(policy, TemporalEnsemble) and policy.exec_steps == 8 and policy.decay == 0.1
+    assert callback.env_spec().exec_steps == 8 and callback.env_spec().max_steps == 12  # asked once, then kept
+    assert (tmp_path / "workers" / "spec.log").is_file()
+
+
+@pytest.mark.integration
+def test_temporal_ensembling_runs_libero_rollouts(tmp_path):
+    from vjepa_wam.sim import list_episodes, run_evaluation
+
+    from .fake_envs import ConstantPolicy
+
+    callback = RolloutEvaluation(suite="libero_spatial", env_kwargs={"max_steps": 20}, tasks=["0"], episodes_per_task=1,
+                                 temporal_ensemble=0.1)
+
+    class Module:
+        def rollout_policy(self, noise_seed=0):
+            return ConstantPolicy(steps=32, action_dim=7, value=0.0)
+
+    episodes = list_episodes("libero_spatial", ["0"], 1)
+    policy = callback.policy(Module(), episodes[0], tmp_path)
+    assert policy.exec_steps == 16  # LIBERO's protocol: 16 of each 32-step chunk, from the env's spec
+    summary = run_evaluation("libero_spatial", {"max_steps": 20}, episodes, policy, out_jsonl=tmp_path / "r.jsonl")
+    (record,) = summary.records
+    assert not record["lost"] and record["steps"] == 20 and record["failure_reason"] == "max_steps"

@@ -4,9 +4,11 @@ At the configured cadence (every N epochs and/or steps, never in the sanity chec
 ``validate``/``test``, rank 0 asks the LightningModule for ``pl_module.rollout_policy(noise_seed=...)`` (a
 :class:`vjepa_wam.sim.Policy`), runs :func:`vjepa_wam.sim.run_evaluation` on the suite's episodes, and logs
 ``rollout/success`` (pooled), ``rollout/<suite>/success``, ``rollout/<suite>/<task>/success`` and
-``rollout/category/<category>/success`` through torchmetrics, a few rollout videos as animated images
+``rollout/category/<category>/success`` through torchmetrics (policy outcomes only) and ``rollout/lost`` (episodes
+the simulator lost on every attempt, see ``vjepa_wam.sim.evaluate``), a few rollout videos as animated images
 (``rollout/video/<episode>``), and writes ``episodes.jsonl`` + ``results.json`` (+ videos, worker logs)
-under ``<trainer.log_dir>/rollouts/<global step>/``.  Other ranks wait at a barrier.
+under ``<trainer.log_dir>/rollouts/<global step>/``.  Other ranks wait at a barrier.  The renders are compared
+with the frame size of the training data (the datamodule's manifest), with a warning when they differ.
 
 Videos go to TensorBoard as GIF image summaries, which is what ``SummaryWriter.add_video`` writes, without
 its moviepy 1.x dependency (moviepy 2 removed the ``moviepy.editor`` module it imports).
@@ -17,6 +19,7 @@ from __future__ import annotations
 import io
 import json
 import re
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +29,8 @@ import torch
 from lightning.pytorch.trainer.states import TrainerFn
 
 from vjepa_wam.sim import EvalSummary, list_episodes, run_evaluation
+from vjepa_wam.sim.base import EnvSpec
+from vjepa_wam.sim.evaluate import env_spec, is_lost, train_frame_sizes
 
 VIDEO_FPS = 10
 
@@ -40,6 +45,8 @@ def success_metrics(summary: EvalSummary) -> dict[str, torch.Tensor]:
 
     groups: dict[str, list[float]] = {"rollout/success": []}
     for record in summary.records:
+        if is_lost(record):
+            continue  # no policy outcome: counted by rollout/lost
         value = float(record["success"])
         groups["rollout/success"].append(value)
         groups.setdefault(_tag(f"rollout/{record['suite']}/success"), []).append(value)
@@ -51,6 +58,7 @@ def success_metrics(summary: EvalSummary) -> dict[str, torch.Tensor]:
         metric = MeanMetric(sync_on_compute=False)  # only rank 0 has rollouts: never all-reduce
         metric.update(torch.tensor(values, dtype=torch.float32))
         metrics[tag] = metric.compute()
+    metrics["rollout/lost"] = torch.tensor(float(summary.lost))
     return metrics
 
 
@@ -79,11 +87,14 @@ class RolloutEvaluation(L.Callback):
         every_n_steps: evaluate every N optimizer steps (None: never during fit by steps).
         num_workers: simulator subprocesses.
         video_episodes: episodes whose rollout videos are logged.
-        timeout_s: seconds a worker may take to answer one message before its episode fails.
+        timeout_s: seconds a worker may take to answer one message before its episode is lost (and retried).
+        retries: runs again of an episode lost to the simulator (worker crash, timeout) before it is recorded as
+            lost; lost episodes never count as policy failures.
         python: interpreter for the workers (None: the trainer's).
         suite_kwargs: options of the suite's episode listing (e.g. LIBERO-Plus ``categories``, demo ``first_seed``).
         temporal_ensemble: ACT-style temporal ensembling of overlapping chunks with this weight decay
-            (``vjepa_wam.policy.TemporalEnsemble``; needs ``env_kwargs.exec_steps``); None: the newest chunk only.
+            (``vjepa_wam.policy.TemporalEnsemble``; actions per chunk from the simulator's spec, ``exec_steps``);
+            None: the newest chunk only.
         noise_seed: seed of the policy's per-episode flow noise (``vjepa_wam.policy.EpisodeNoise``): the same
             checkpoint gives the same rollouts; another seed re-rolls them.  None: torch's global generator.
     """
@@ -103,6 +114,7 @@ class RolloutEvaluation(L.Callback):
         suite_kwargs: dict[str, Any] | None = None,
         temporal_ensemble: float | None = None,
         noise_seed: int | None = 0,
+        retries: int = 1,
     ) -> None:
         for name, value in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
             if value is not None and value < 1:
@@ -112,9 +124,10 @@ class RolloutEvaluation(L.Callback):
         self.every_n_epochs, self.every_n_steps = every_n_epochs, every_n_steps
         self.num_workers, self.video_episodes, self.timeout_s = num_workers, video_episodes, timeout_s
         self.python, self.suite_kwargs = python, dict(suite_kwargs or {})
-        if temporal_ensemble is not None and "exec_steps" not in self.env_kwargs:
-            raise ValueError("RolloutEvaluation.temporal_ensemble needs env_kwargs.exec_steps (actions per request)")
-        self.temporal_ensemble, self.noise_seed = temporal_ensemble, noise_seed
+        if retries < 0:
+            raise ValueError(f"RolloutEvaluation.retries must be >= 0, got {retries}")
+        self.temporal_ensemble, self.noise_seed, self.retries = temporal_ensemble, noise_seed, retries
+        self._spec: EnvSpec | None = None
         self.last_summary: EvalSummary | None = None
         self._last_step = -1
 
@@ -157,6 +170,7 @@ class RolloutEvaluation(L.Callback):
     def _run(self, trainer: L.Trainer, pl_module: L.LightningModule) -> EvalSummary:
         out_dir = self.output_dir(trainer)
         episodes = list_episodes(self.suite, self.tasks, self.episodes_per_task, **self.suite_kwargs)
+        manifest = getattr(getattr(trainer, "datamodule", None), "manifest", None)
         was_training = pl_module.training
         pl_module.eval()
         try:
@@ -165,12 +179,14 @@ class RolloutEvaluation(L.Callback):
                     self.suite,
                     self.env_kwargs,
                     episodes,
-                    self.policy(pl_module),
+                    self.policy(pl_module, episodes[0], out_dir),
                     num_workers=self.num_workers,
                     out_jsonl=out_dir / "episodes.jsonl",
                     timeout_s=self.timeout_s,
                     python=self.python,
                     video_episodes=self.video_episodes,
+                    retries=self.retries,
+                    train_frames=train_frame_sizes(manifest) if manifest else None,
                 )
         finally:
             pl_module.train(was_training)
@@ -180,19 +196,29 @@ class RolloutEvaluation(L.Callback):
             "epoch": trainer.current_epoch,
             "seconds": summary.seconds,
             "success_rate": summary.success_rate,
+            "lost": summary.lost,
             "tables": summary.tables,
         }
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
         return summary
 
-    def policy(self, pl_module: L.LightningModule):
+    def policy(self, pl_module: L.LightningModule, episode=None, out_dir: Path | None = None):
         """The module's rollout policy, temporally ensembled when ``temporal_ensemble`` is set."""
         policy = pl_module.rollout_policy(noise_seed=self.noise_seed)
         if self.temporal_ensemble is None:
             return policy
         from vjepa_wam.policy import TemporalEnsemble
 
-        return TemporalEnsemble(policy, self.env_kwargs["exec_steps"], self.temporal_ensemble)
+        return TemporalEnsemble(policy, self.env_spec(episode, out_dir).exec_steps, self.temporal_ensemble)
+
+    def env_spec(self, episode=None, out_dir: Path | None = None) -> EnvSpec:
+        """The simulator's spec (actions per chunk, ...), asked once of a worker (with ``episode``'s kwargs)."""
+        if self._spec is None:
+            if episode is None:
+                episode = list_episodes(self.suite, self.tasks, 1, **self.suite_kwargs)[0]
+            log = (out_dir or Path(tempfile.gettempdir()) / "vjepa_wam") / "workers" / "spec.log"
+            self._spec = env_spec(self.suite, self.env_kwargs, log, episode, self.python, self.timeout_s)
+        return self._spec
 
     def _log_videos(self, trainer: L.Trainer, summary: EvalSummary) -> None:
         for logger in trainer.loggers:

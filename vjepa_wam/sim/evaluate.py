@@ -4,8 +4,14 @@
 worker to ask for an action chunk (or to finish), up to ``batch_window_s`` after the first message so a
 worker that is building its simulator does not stall the others, then calls ``policy.act`` once on all
 pending requests.  Each finished episode is appended to the JSONL at once (fsynced); a rerun skips the
-ids already there, so an interrupted evaluation resumes.  A worker that crashes or does not answer within
-``timeout_s`` fails its episode with the reason and is restarted for the next one.
+ids already there, so an interrupted evaluation resumes.
+
+An episode lost to the simulator rather than decided by the policy (its worker crashed, did not answer within
+``timeout_s``, or could not build the simulator) is an infrastructure failure: the worker is restarted and the
+episode run again, up to ``retries`` more times (default once).  One lost on every attempt is recorded with
+``lost: true``; ``success_rate`` counts policy outcomes only and every table says how many episodes were
+``lost``; a rerun (resume) runs lost episodes again instead of counting them.  Exceptions inside the episode
+loop (a malformed action chunk, the simulator raising on an action) stay policy failures.
 
 ``shard_episodes`` splits an episode list deterministically (``--shard i/n``, e.g. a SLURM array) and
 ``merge_results`` turns any set of JSONL files into the same tables as one unsharded run.
@@ -27,6 +33,7 @@ import re
 import selectors
 import sys
 import time
+import warnings
 from collections import defaultdict, deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -36,11 +43,11 @@ from typing import Any
 import numpy as np
 
 from vjepa_wam.io import write_video
-from vjepa_wam.sim.base import EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
+from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
 from vjepa_wam.sim.worker import WorkerDied, WorkerProcess
 
 RESULT_KEYS = ("episode_id", "suite", "task", "category", "seed", "init_state", "instruction", "success", "steps",
-               "seconds", "failure_reason")
+               "seconds", "failure_reason", "lost", "infra_failures")
 VIDEO_FPS = 10
 
 
@@ -73,10 +80,18 @@ def append_result(path: Path, record: Mapping[str, Any]) -> None:
 
 
 # -- tables --------------------------------------------------------------------------------------------
+def is_lost(record: Mapping[str, Any]) -> bool:
+    """An episode the simulator lost on every attempt (no policy outcome).  Records written before episodes
+    could be lost have no ``lost`` key: they are policy outcomes."""
+    return bool(record.get("lost", False))
+
+
 def _rate(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    successes = sum(bool(r["success"]) for r in records)
-    return {"episodes": len(records), "successes": successes,
-            "success_rate": successes / len(records) if records else 0.0}
+    """Success over the policy outcomes; ``lost`` episodes are counted apart."""
+    decided = [r for r in records if not is_lost(r)]
+    successes = sum(bool(r["success"]) for r in decided)
+    return {"episodes": len(decided), "successes": successes,
+            "success_rate": successes / len(decided) if decided else 0.0, "lost": len(records) - len(decided)}
 
 
 def _group(records: Iterable[Mapping[str, Any]], key: Any) -> dict[str, list[Mapping[str, Any]]]:
@@ -92,21 +107,27 @@ def summarize(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
     """Success tables: pooled, per suite (with the mean of its task rates), per task, per category.
 
     ``task_mean`` is the macro average over tasks (LIBERO suites, RoboCasa-GR1); ``success_rate`` pools
-    episodes (LIBERO-Plus overall).  They agree when every task has the same number of episodes.
+    episodes (LIBERO-Plus overall).  They agree when every task has the same number of episodes.  Both count
+    policy outcomes only; ``lost`` counts the episodes the simulator lost (a task with no outcome is left out of
+    ``task_mean``).
     """
     records = list(records)
     per_task = {name: _rate(group) for name, group in _group(records, lambda r: f"{r['suite']}/{r['task']}").items()}
     per_suite = {}
     for suite, group in _group(records, lambda r: r["suite"]).items():
-        tasks = [per_task[f"{suite}/{t}"]["success_rate"] for t in sorted({r["task"] for r in group})]
-        per_suite[suite] = {**_rate(group), "task_mean": float(np.mean(tasks))}
+        tasks = [per_task[f"{suite}/{t}"] for t in sorted({r["task"] for r in group})]
+        per_suite[suite] = {**_rate(group), "task_mean": _task_mean(tasks)}
     return {
-        "pooled": {**_rate(records), "task_mean": float(np.mean([t["success_rate"] for t in per_task.values()]))
-                   if per_task else 0.0},
+        "pooled": {**_rate(records), "task_mean": _task_mean(list(per_task.values()))},
         "per_suite": per_suite,
         "per_task": per_task,
         "per_category": {name: _rate(group) for name, group in _group(records, lambda r: r.get("category")).items()},
     }
+
+
+def _task_mean(tasks: Sequence[Mapping[str, Any]]) -> float:
+    rates = [t["success_rate"] for t in tasks if t["episodes"]]
+    return float(np.mean(rates)) if rates else 0.0
 
 
 def _dedupe(records: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
@@ -162,7 +183,13 @@ class EvalSummary:
 
     @property
     def success_rate(self) -> float:
+        """Successes over policy outcomes (lost episodes are not failures)."""
         return float(self.tables["pooled"]["success_rate"])
+
+    @property
+    def lost(self) -> int:
+        """Episodes the simulator lost on every attempt (crash, timeout, no simulator)."""
+        return int(self.tables["pooled"]["lost"])
 
 
 @dataclass
@@ -189,11 +216,11 @@ def _pick(queue: deque[EpisodeSpec], env_key: str) -> EpisodeSpec:
 
 
 def _record(episode: EpisodeSpec, success: bool, steps: int, seconds: float, reason: str,
-            instruction: str = "") -> dict[str, Any]:
+            instruction: str = "", infra_failures: Sequence[str] = (), lost: bool = False) -> dict[str, Any]:
     return {"episode_id": episode.episode_id, "suite": episode.suite, "task": episode.task,
             "category": episode.category, "seed": episode.seed, "init_state": episode.init_state,
             "instruction": instruction, "success": bool(success), "steps": int(steps), "seconds": round(seconds, 3),
-            "failure_reason": "" if success else reason}
+            "failure_reason": "" if success else reason, "lost": lost, "infra_failures": list(infra_failures)}
 
 
 def _gather(slots: list[_Slot], batch_window_s: float) -> list[tuple[_Slot, dict[str, Any] | None, str]]:
@@ -235,10 +262,13 @@ class _Evaluation:
     """State of one :func:`run_evaluation` call (kept small so each step is a short method)."""
 
     def __init__(self, target: str, env_kwargs: Mapping[str, Any], out: Path, timeout_s: float,
-                 video_ids: set[str], video_dir: Path) -> None:
+                 video_ids: set[str], video_dir: Path, queue: deque[EpisodeSpec], retries: int = 1,
+                 train_frames: Mapping[str, Sequence[int]] | None = None) -> None:
         self.target, self.env_kwargs, self.out, self.timeout_s = target, dict(env_kwargs), out, timeout_s
-        self.video_ids, self.video_dir = video_ids, video_dir
+        self.video_ids, self.video_dir, self.queue, self.retries = video_ids, video_dir, queue, retries
+        self.train_frames = dict(train_frames) if train_frames else None  # checked at the first request
         self.videos: dict[str, np.ndarray] = {}
+        self.infra_failures: dict[str, list[str]] = defaultdict(list)  # episode id -> reasons of its lost attempts
 
     def begin(self, slot: _Slot, episode: EpisodeSpec) -> None:
         slot.episode, slot.started = episode, time.monotonic()
@@ -258,20 +288,37 @@ class _Evaluation:
             self.fail(slot, f"worker crashed: {err}")
 
     def fail(self, slot: _Slot, reason: str) -> None:
-        slot.worker.kill()  # restarted lazily with the next episode
-        slot.env_key = ""
-        self.finish(slot, success=False, steps=0, reason=reason)
+        """The worker crashed or hung: restart it (lazily) and retry the episode or record it lost."""
+        slot.worker.kill()
+        self.lose(slot, reason)
 
-    def finish(self, slot: _Slot, success: bool, steps: int, reason: str, instruction: str = "") -> None:
+    def lose(self, slot: _Slot, reason: str) -> None:
+        """An infrastructure failure of the slot's episode: run it again first, up to ``retries`` more times."""
         assert slot.episode is not None
+        slot.env_key = ""
+        failures = self.infra_failures[slot.episode.episode_id]
+        failures.append(reason)
+        if len(failures) <= self.retries:
+            self.queue.appendleft(slot.episode)
+            slot.episode = None
+        else:
+            self.finish(slot, success=False, steps=0, reason=reason, lost=True)
+
+    def finish(self, slot: _Slot, success: bool, steps: int, reason: str, instruction: str = "",
+               lost: bool = False) -> None:
+        assert slot.episode is not None
+        failures = self.infra_failures.pop(slot.episode.episode_id, [])
         append_result(self.out, _record(slot.episode, success, steps, time.monotonic() - slot.started, reason,
-                                        instruction))
+                                        instruction, failures, lost))
         slot.episode = None
 
     def handle(self, slot: _Slot, message: dict[str, Any], requests: list[tuple[_Slot, PolicyRequest]]) -> None:
         assert slot.episode is not None
         kind = message.get("type")
         if kind == "request":
+            if self.train_frames is not None:
+                check_render_size(message["frames"], self.train_frames)
+                self.train_frames = None
             requests.append((slot, PolicyRequest(frames=message["frames"], state=message["state"],
                                                  instruction=message["instruction"],
                                                  episode_id=slot.episode.episode_id)))
@@ -281,12 +328,17 @@ class _Evaluation:
             self.finish(slot, message["success"], message["steps"], message["reason"], message["instruction"])
         elif kind == "error":
             slot.env_key = ""
-            self.finish(slot, False, 0, "episode error: " + message["error"].strip().splitlines()[-1][-300:])
+            error = message["error"].strip().splitlines()[-1][-300:]
+            if message.get("stage") == "env":  # the simulator could not be built: no policy outcome
+                self.lose(slot, "simulator not built: " + error)
+            else:
+                self.finish(slot, False, 0, "episode error: " + error)
         else:
             self.fail(slot, f"worker sent unknown message type {kind!r}")
 
-    def run(self, slots: list[_Slot], queue: deque[EpisodeSpec], policy: Policy, batch_window_s: float) -> None:
+    def run(self, slots: list[_Slot], policy: Policy, batch_window_s: float) -> None:
         """Rounds until every episode is recorded: assign idle workers, gather, one batched policy call."""
+        queue = self.queue
         while queue or any(s.episode is not None for s in slots):
             for slot in slots:
                 if slot.episode is None and queue:
@@ -309,6 +361,54 @@ class _Evaluation:
         write_rollout_video(self.video_dir / (re.sub(r"[^A-Za-z0-9_.-]+", "_", episode_id) + ".mp4"), frames_THWC, VIDEO_FPS)
 
 
+def check_render_size(frames: Mapping[str, np.ndarray], train_frames: Mapping[str, Sequence[int]]) -> None:
+    """Warns when a view's rollout frames (2, H, W, 3) are of another size than the training data's (H, W)."""
+    differ = [f"{view} renders {f.shape[1]}x{f.shape[2]} px, the training data holds "
+              f"{train_frames[view][0]}x{train_frames[view][1]} px"
+              for view, f in frames.items() if view in train_frames and tuple(f.shape[1:3]) != tuple(train_frames[view])]
+    if differ:
+        warnings.warn(
+            f"rollout frames are not the training data's size ({'; '.join(differ)}): the encoder resizes both to "
+            "its input size, but the policy sees other detail than it was trained on. Render at the data's size "
+            "(env_kwargs image_size) or train on data of the render size (docs/integrity.md \"The paper's LIBERO "
+            "set\")",
+            stacklevel=2,
+        )
+
+
+def train_frame_sizes(manifest: Mapping[str, Any]) -> dict[str, tuple[int, int]]:
+    """view -> (H, W) of the frames of an episode manifest (``vjepa-wam-prep``'s ``manifest.json``)."""
+    return {view: (int(spec["shape"][1]), int(spec["shape"][2])) for view, spec in manifest["keys"]["frames"].items()}
+
+
+def env_spec(env_name: str, env_kwargs: Mapping[str, Any] | None, log_path: Path, episode: EpisodeSpec | None = None,
+             python: str | None = None, timeout_s: float = 600.0) -> EnvSpec:
+    """The :class:`EnvSpec` of a suite's simulator with ``env_kwargs`` (and ``episode``'s own), asked of a worker
+    subprocess: the simulator may need its own interpreter and is never imported here."""
+    kwargs = {**(env_kwargs or {}), **(episode.env_kwargs if episode else {})}
+    worker = WorkerProcess(python, log_path)
+    worker.start()
+    try:
+        worker.send({"cmd": "spec", "target": env_entry(env_name).target, "env_kwargs": kwargs})
+        deadline = time.monotonic() + timeout_s
+        with selectors.DefaultSelector() as selector:
+            selector.register(worker.fileno(), selectors.EVENT_READ)
+            message = None
+            while message is None and time.monotonic() < deadline:
+                if selector.select(timeout=max(deadline - time.monotonic(), 0.0)):
+                    message = worker.poll_message()
+    except WorkerDied as err:
+        raise RuntimeError(f"{env_name}: the worker asked for the simulator's spec died: {err}") from err
+    finally:
+        worker.close()
+    if message is None:
+        raise RuntimeError(f"{env_name}: no simulator spec within {timeout_s:.0f}s (worker log: {log_path})")
+    if message.get("type") != "spec":
+        raise RuntimeError(f"{env_name}: the simulator could not be built: "
+                           + str(message.get("error", message)).strip().splitlines()[-1])
+    return EnvSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in message["spec"].items()})
+
+
 def write_rollout_video(path: Path, frames_THWC: np.ndarray, fps: int) -> None:
     """H.264 MP4 (yuv420p) of an episode's uint8 RGB frames; odd sizes are padded to even."""
     frames_THWC = np.pad(frames_THWC, ((0, 0), (0, frames_THWC.shape[1] % 2), (0, frames_THWC.shape[2] % 2), (0, 0)))
@@ -327,6 +427,8 @@ def run_evaluation(
     python: str | None = None,
     video_episodes: int = 0,
     batch_window_s: float = 1.0,
+    retries: int = 1,
+    train_frames: Mapping[str, Sequence[int]] | None = None,
 ) -> EvalSummary:
     """Evaluates ``policy`` on ``episodes`` of suite ``env_name`` with ``num_workers`` simulator processes.
 
@@ -341,6 +443,10 @@ def run_evaluation(
         python: interpreter for the workers (None: this one).
         video_episodes: record videos of the first this many requested episodes.
         batch_window_s: how long a round waits for slower workers once one has answered.
+        retries: runs again of an episode lost to the simulator (worker crash, timeout, no simulator) before it is
+            recorded as lost; episodes already recorded as lost in ``out_jsonl`` are run again too.
+        train_frames: view -> (H, W) of the training data's frames (:func:`train_frame_sizes`); the first request's
+            frames are compared with them, and a warning names every view rendered at another size.
     """
     start = time.monotonic()
     ids = [e.episode_id for e in episodes]
@@ -349,14 +455,17 @@ def run_evaluation(
                          f"{sorted({i for i in ids if ids.count(i) > 1})[:5]}")
     out = Path(out_jsonl)
     out.parent.mkdir(parents=True, exist_ok=True)
-    done = {r["episode_id"] for r in read_results(out)}
+    if retries < 0:
+        raise ValueError(f"retries={retries}: expected >= 0 (runs again of an episode lost to the simulator)")
+    done = {r["episode_id"] for r in _dedupe(read_results(out)) if not is_lost(r)}  # lost ones: run again
     queue = deque(e for e in episodes if e.episode_id not in done)
     state = _Evaluation(env_entry(env_name).target, env_kwargs or {}, out, timeout_s,
-                        {e.episode_id for e in episodes[:video_episodes]}, out.parent / "videos")
+                        {e.episode_id for e in episodes[:video_episodes]}, out.parent / "videos", queue, retries,
+                        train_frames)
     slots = [_Slot(WorkerProcess(python, out.parent / "workers" / f"worker-{i}.log"))
              for i in range(max(1, min(num_workers, len(queue))))] if queue else []
     try:
-        state.run(slots, queue, policy, batch_window_s)
+        state.run(slots, policy, batch_window_s)
     finally:
         for slot in slots:
             slot.worker.close()
@@ -400,6 +509,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--num-workers", type=int, default=1, help="simulator subprocesses")
     run.add_argument("--out", required=True, help="results JSONL (appended; rerun resumes)")
     run.add_argument("--timeout", type=float, default=600.0, help="seconds a worker may take per reply")
+    run.add_argument("--data-root", default=None,
+                     help="the training dataset root: its frame size is compared with the rollout renders")
+    run.add_argument("--retries", type=int, default=1,
+                     help="runs again of an episode lost to the simulator (crash, timeout) before it is recorded lost")
     run.add_argument("--python", default=None, help="interpreter for the workers (default: this one)")
     run.add_argument("--video-episodes", type=int, default=0, help="record videos of the first N episodes")
     merge = sub.add_parser("merge", help="merge result JSONL files (shards) into tables")
@@ -417,8 +530,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         episodes = shard_episodes(list_episodes(args.suite, args.tasks, args.episodes_per_task, **args.suite_kwargs),
                                   index, count)
         policy = load_policy(args.policy, args.policy_kwargs)
+        train_frames = None
+        if args.data_root:
+            from vjepa_wam.data.shards import load_manifest
+
+            train_frames = train_frame_sizes(load_manifest(args.data_root))
         summary = run_evaluation(args.suite, args.env_kwargs, episodes, policy, args.num_workers, args.out,
-                                 args.timeout, args.python, args.video_episodes)
+                                 args.timeout, args.python, args.video_episodes, retries=args.retries,
+                                 train_frames=train_frames)
         tables = summary.tables
         args.out = str(Path(args.out).with_suffix(".tables.json"))
     text = json.dumps(tables, indent=2, sort_keys=True)

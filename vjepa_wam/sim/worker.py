@@ -7,15 +7,17 @@ pickles (protocol 4) on the worker's stdin/stdout; inside the worker, file descr
 stderr first so prints from simulator libraries cannot corrupt the stream.
 
 Parent -> worker: ``{"cmd": "episode", "target", "env_kwargs", "episode", "record_video", "video_fps"}``,
-``{"cmd": "actions", "actions": (K, A)}``, ``{"cmd": "close"}``.
+``{"cmd": "actions", "actions": (K, A)}``, ``{"cmd": "spec", "target", "env_kwargs"}`` (answered with
+``{"type": "spec", "spec": EnvSpec fields}``), ``{"cmd": "close"}``.
 Worker -> parent: ``{"type": "request", "frames", "state", "instruction"}``, then finally
 ``{"type": "result", "success", "steps", "reason", "instruction", "seconds", "video"}`` or
-``{"type": "error", "error"}`` (the simulator or the episode loop raised, e.g. on a malformed action chunk;
-the worker drops its env and stays usable).
+``{"type": "error", "stage", "error"}`` (``stage`` ``env``: the simulator could not be built; ``episode``: the
+simulator or the episode loop raised, e.g. on a malformed action chunk; the worker drops its env and stays usable).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
@@ -142,6 +144,11 @@ class _Worker:
         episode = EpisodeSpec.from_dict(message["episode"])
         try:
             env = self._env_for(message["target"], {**message["env_kwargs"], **episode.env_kwargs})
+        except Exception:  # noqa: BLE001 - the simulator could not be built: an infrastructure failure
+            self.drop_env()
+            self.send({"type": "error", "stage": "env", "error": traceback.format_exc(limit=8)})
+            return
+        try:
             stride = max(1, round(env.spec.fps / message.get("video_fps", env.spec.fps)))
             outcome = run_episode(env, episode, self.act, record_video=bool(message.get("record_video")),
                                   video_stride=stride)
@@ -149,11 +156,21 @@ class _Worker:
             raise
         except Exception:  # noqa: BLE001 - any simulator error fails this episode, not the worker
             self.drop_env()
-            self.send({"type": "error", "error": traceback.format_exc(limit=8)})
+            self.send({"type": "error", "stage": "episode", "error": traceback.format_exc(limit=8)})
             return
         self.send({"type": "result", "success": outcome.success, "steps": outcome.steps, "reason": outcome.reason,
                    "instruction": outcome.instruction, "seconds": time.monotonic() - start,
                    "video": outcome.video_THWC})
+
+    def send_spec(self, message: Mapping[str, Any]) -> None:
+        """Builds the simulator (kept for the episodes that follow) and sends its :class:`EnvSpec`."""
+        try:
+            env = self._env_for(message["target"], message["env_kwargs"])
+        except Exception:  # noqa: BLE001 - reported to the parent, like an episode's simulator
+            self.drop_env()
+            self.send({"type": "error", "stage": "env", "error": traceback.format_exc(limit=8)})
+            return
+        self.send({"type": "spec", "spec": dataclasses.asdict(env.spec)})
 
     def serve(self) -> None:
         try:
@@ -161,6 +178,9 @@ class _Worker:
                 message = read_message(self.commands)
                 if message["cmd"] == "close":
                     break
+                if message["cmd"] == "spec":
+                    self.send_spec(message)
+                    continue
                 if message["cmd"] != "episode":
                     raise RuntimeError(f"worker got unexpected command {message['cmd']!r}")
                 self.run_one(message)
