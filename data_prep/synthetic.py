@@ -104,7 +104,8 @@ def write_libero_hdf5(
                 "language_instruction": instruction,
             }
             data.attrs["problem_info"] = json.dumps(problem)
-            data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Tabletop_Manipulation", "env_kwargs": {}})
+            env_args = {"type": 1, "env_name": "Libero_Tabletop_Manipulation", "env_kwargs": {}}
+            data.attrs["env_args"] = json.dumps(env_args)
             task = path.stem.removesuffix("_demo")  # LIBERO names its files after the task's BDDL file
             data.attrs["bddl_file_name"] = bddl_file or f"libero/libero/bddl_files/{task}.bddl"
             data.attrs["macros_image_convention"] = "opengl"

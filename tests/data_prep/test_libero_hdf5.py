@@ -210,10 +210,13 @@ def test_prompts_are_the_benchmark_task_language_and_the_bddl_text_is_kept(tmp_p
                       instruction="stack the cups")  # no benchmark task: its own text
     out = tmp_path / "out"
     assert main(["libero-hdf5", "--src", str(src), "--out", str(out)]) == 0
-    assert "prompts: 2 files from LIBERO's benchmark task.language, 1 from their problem_info" in capsys.readouterr().out
+    out_text = capsys.readouterr().out
+    assert "prompts: 2 files from LIBERO's benchmark task.language, 1 from their problem_info" in out_text
     episodes = {e.episode_id.split("__")[1]: e for e in iter_episodes(out)}
     spatial = episodes[f"{SPATIAL_TASK}_demo"]
-    assert spatial.instructions == ["pick up the black bowl between the plate and the ramekin and place it on the plate"]
+    assert spatial.instructions == [
+        "pick up the black bowl between the plate and the ramekin and place it on the plate"
+    ]
     assert spatial.instructions == [benchmark_tasks()[SPATIAL_TASK].language]  # what LiberoEnv sends
     assert spatial.source["bddl_instruction"] == bddl and spatial.source["suite"] == "libero_spatial"
     assert episodes[f"{GOAL_TASK}_demo"].instructions == ["open the middle drawer of the cabinet"]
@@ -257,7 +260,8 @@ def test_an_alignment_that_cannot_be_told_is_one_error_and_can_be_given(libero_s
                                            r"--frame-alignment observation_after_action"):
         write_dataset(LiberoHDF5Source(libero_src), tmp_path / "out")
     out = tmp_path / "given"
-    argv = ["libero-hdf5", "--src", str(libero_src), "--out", str(out), "--frame-alignment", "observation_before_action"]
+    argv = ["libero-hdf5", "--src", str(libero_src), "--out", str(out),
+            "--frame-alignment", "observation_before_action"]
     assert main(argv) == 0
     files = json.loads((out / "manifest.json").read_text())["source"]["frame_alignment"]["files"]
     assert files["libero_goal/open_the_drawer_demo.hdf5"] == {"stored": "observation_before_action",

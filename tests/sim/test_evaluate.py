@@ -98,7 +98,8 @@ def test_a_simulator_that_cannot_be_built_loses_its_episodes(tmp_path):
                              ConstantPolicy(), num_workers=1, out_jsonl=tmp_path / "r.jsonl", timeout_s=60)
     assert summary.lost == 2 and summary.tables["pooled"]["episodes"] == 0
     for record in summary.records:
-        assert record["failure_reason"].startswith("simulator not built: TypeError") and len(record["infra_failures"]) == 2
+        assert record["failure_reason"].startswith("simulator not built: TypeError")
+        assert len(record["infra_failures"]) == 2
     with pytest.raises(ValueError, match="retries=-1"):
         run_evaluation(TARGET, {}, [], ConstantPolicy(), out_jsonl=tmp_path / "x.jsonl", retries=-1)
 

@@ -365,7 +365,8 @@ def check_render_size(frames: Mapping[str, np.ndarray], train_frames: Mapping[st
     """Warns when a view's rollout frames (2, H, W, 3) are of another size than the training data's (H, W)."""
     differ = [f"{view} renders {f.shape[1]}x{f.shape[2]} px, the training data holds "
               f"{train_frames[view][0]}x{train_frames[view][1]} px"
-              for view, f in frames.items() if view in train_frames and tuple(f.shape[1:3]) != tuple(train_frames[view])]
+              for view, f in frames.items()
+              if view in train_frames and tuple(f.shape[1:3]) != tuple(train_frames[view])]
     if differ:
         warnings.warn(
             f"rollout frames are not the training data's size ({'; '.join(differ)}): the encoder resizes both to "
