@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import pytest
@@ -68,8 +69,11 @@ def test_a_mismatched_checkpoint_is_one_clear_error(tiny_root, tmp_path):
 def test_interrupted_and_resumed_run_reproduces_the_losses(tiny_root, tmp_path, ckpt, resumed_steps):
     full = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "a", "--trainer.max_steps", "10")
     ckpt_dir = Path(full.trainer.checkpoint_callback.dirpath)
-    resumed = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "b", "--trainer.max_steps", "10",
-                      "--ckpt_path", str(ckpt_dir / ckpt))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        resumed = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "b", "--trainer.max_steps", "10",
+                          "--ckpt_path", str(ckpt_dir / ckpt))
+    assert not [w for w in caught if "dataloader is not resumable" in str(w.message)]  # its position is restored
     assert resumed.trainer.global_step == 10
     a = scalars(Path(full.trainer.logger.log_dir), f"train/{K.LOSS_TOTAL}")
     b = scalars(Path(resumed.trainer.logger.log_dir), f"train/{K.LOSS_TOTAL}")

@@ -290,6 +290,10 @@ def _zero() -> int:
     return 0
 
 
+# The start of Lightning's mid-epoch resume warning (lightning.pytorch.loops.training_epoch_loop).
+LIGHTNING_NOT_RESUMABLE = "You're resuming from a checkpoint that ended before the epoch ended and your dataloader is"
+
+
 class EpochLoader(DataLoader):
     """DataLoader (batch_size=None: the stream batches) that advances the stream's epoch on every pass.
 
@@ -302,6 +306,11 @@ class EpochLoader(DataLoader):
     def resume(self, epoch: int, batches: int) -> None:
         self.dataset.epoch = epoch - 1
         self._resume_skip = batches
+        # Lightning warns that "your dataloader is not resumable" when a run resumes mid-epoch from a loader without
+        # state_dict/load_state_dict.  This loader is resumed here, from the datamodule's checkpointed position,
+        # which is the trainer's count of processed batches: a loader's own count would be a batch ahead, since
+        # Lightning prefetches one batch of a stream of unknown length.  The warning does not apply: drop it, only it.
+        warnings.filterwarnings("ignore", message=LIGHTNING_NOT_RESUMABLE, category=UserWarning)
 
     def __iter__(self):
         self.dataset.epoch += 1
