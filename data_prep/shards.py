@@ -256,12 +256,13 @@ def episode_order(count: int, shuffle_seed: int | None) -> list[int]:
     return [int(i) for i in np.random.default_rng(shuffle_seed).permutation(count)]
 
 
-def conversion_plan(refs: Sequence[Any], shuffle_seed: int | None, shard_size: int, codec: str) -> dict:
-    """What decides each shard's content (``shards/order.json``): which references, in which order, how packed."""
-    keys = json.dumps([ref.key for ref in refs]).encode()
+def conversion_plan(listed: Sequence[Any], shuffle_seed: int | None, shard_size: int, codec: str) -> dict:
+    """What decides each shard's content (``shards/order.json``): the source's references (``listed``, in the
+    source's order), the order the seed puts them in, and how they are packed."""
+    keys = json.dumps([ref.key for ref in listed]).encode()
     return {
         "shuffle_seed": shuffle_seed,
-        "episodes": len(refs),
+        "episodes": len(listed),
         "refs_sha256": hashlib.sha256(keys).hexdigest(),
         "shard_size": shard_size,
         "frame_codec": codec,
@@ -284,7 +285,11 @@ def _claim_plan(out: Path, plan: dict) -> None:
                 f"{out}: a converted dataset without shards/{ORDER_FILE}, so its episode order is unknown: convert "
                 "into an empty --out (or delete this one)"
             )
-        differs = "; ".join(f"{k} {found.get(k)!r} there, {v!r} now" for k, v in plan.items() if found.get(k) != v)
+        differs = "; ".join(
+            "the source lists other episodes" if k == "refs_sha256" else f"{k} {found.get(k)!r} there, {v!r} now"
+            for k, v in plan.items()
+            if found.get(k) != v
+        )
         raise ValueError(
             f"{path}: the dataset at {out} was converted with another episode list or order ({differs}); "
             f"resuming would mix the two (episodes twice or missing): pass the same source and options "
@@ -325,7 +330,7 @@ def write_dataset(
     if not listed:
         raise ValueError(f"{source.name}: no episodes found in the source")
     refs = [listed[i] for i in episode_order(len(listed), shuffle_seed)]
-    plan = conversion_plan(refs, shuffle_seed, shard_size, codec)
+    plan = conversion_plan(listed, shuffle_seed, shard_size, codec)
     _claim_plan(out, plan)
     summaries = []
     with tqdm(total=len(refs), desc=source.name, unit="ep") as bar:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import runpy
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -151,3 +153,27 @@ def test_a_rerun_rewrites_shards_that_fail_their_checksum_or_whose_sources_chang
     assert "episodes-000001.tar" in err and "episodes-000002.tar" not in err  # both demos of that file, only them
     ep = next(iter(iter_episodes(root)))
     assert ep.actions[0, 0] == np.float32(0.25)
+
+
+def test_records_a_reader_drops_are_hashed_too(root):
+    from vjepa_wam.data.shards import ShardError, iter_records, load_manifest, sha256_file
+
+    shard = load_manifest(root)["shards"][0]
+    path = root / shard["path"]
+    assert sha256_file(path) == shard["sha256"]
+    drop_all = lambda meta: False  # noqa: E731 - a validation split that holds none of this shard's episodes
+    assert list(iter_records(path, drop_all, shard["episodes"], shard["sha256"])) == []
+    kept = list(iter_records(path, None, shard["episodes"], shard["sha256"]))
+    assert [k for k, _ in kept] == shard["episode_ids"] and len(kept[0][1]) == 5  # meta, actions, state, 2 views
+    flip_bit(path, 0.9)  # inside a view's frames: a member the dropping reader never decodes
+    with pytest.raises(ShardError, match="is corrupted: its sha256"):
+        list(iter_records(path, drop_all, shard["episodes"], shard["sha256"]))
+
+
+@pytest.mark.integration
+def test_the_bad_input_table_in_the_docs_is_what_the_cases_print(tmp_path):
+    repo = Path(__file__).resolve().parents[2]
+    cases = runpy.run_path(str(repo / "docs" / "integrity_cases.py"))
+    doc = (repo / "docs" / "integrity.md").read_text()
+    listed = doc[doc.index(cases["BEGIN"]) + len(cases["BEGIN"]) : doc.index(cases["END"])].strip()
+    assert cases["table"](tmp_path, cases["Cases"](tmp_path).rows()) == listed  # re-run: docs/integrity_cases.py --write

@@ -164,8 +164,7 @@ def test_shards_mix_tasks_in_a_recorded_seeded_order(libero_src, tmp_path):
     assert sorted(order) == source_ids and order == [source_ids[i] for i in prep_shards.episode_order(4, 0)]
     assert all(len({i.split("__")[1] for i in s["episode_ids"]}) == 2 for s in mixed["shards"])
     plan = json.loads((tmp_path / "mixed" / "shards" / "order.json").read_text())
-    assert plan == prep_shards.conversion_plan([LiberoHDF5Source(libero_src).refs()[i] for i in
-                                                 prep_shards.episode_order(4, 0)], 0, 2, "npy")
+    assert plan == prep_shards.conversion_plan(LiberoHDF5Source(libero_src).refs(), 0, 2, "npy")
     assert plan["shuffle_seed"] == 0 and plan["episodes"] == 4
     cli = tmp_path / "cli"
     argv = ["libero-hdf5", "--src", str(libero_src), "--out", str(cli), "--shard-size", "2", "--shuffle-seed", "0"]

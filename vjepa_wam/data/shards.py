@@ -39,7 +39,6 @@ from vjepa_wam.io import atomic_path, write_video
 EPISODE_FORMAT = "vjepa_wam.episodes/1"
 META, ACTIONS, STATE = "meta.json", "actions.npy", "state.npy"
 EPISODE_MEMBERS = (META, ACTIONS, STATE)  # every episode record has these (and one member per view)
-_TAR_BUFFER = 1 << 20  # read size of the streaming tar reader
 RESERVED_VIEW_NAMES = ("meta", "actions", "state")
 _KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 _VIEW_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
@@ -265,20 +264,50 @@ def split_member(name: str) -> tuple[str, str]:
 
 
 class _HashingReader:
-    """Read-only file wrapper that feeds every byte read through it to sha256 (tar's stream mode reads in order)."""
+    """A read-only file that feeds every byte of the file to sha256 exactly once, in order, whatever is read.
+
+    The tar reader reads members and seeks past the ones it drops; a seek beyond the bytes hashed so far reads
+    (and hashes) the gap first, so the hash always covers a prefix of the file and :meth:`hexdigest` finishes it.
+    """
 
     def __init__(self, raw: BinaryIO) -> None:
-        self.raw, self.hash = raw, hashlib.sha256()
+        self.raw, self.hash, self.pos, self.hashed = raw, hashlib.sha256(), 0, 0
+
+    def _hash_to(self, offset: int | None) -> None:
+        self.raw.seek(self.hashed)
+        while offset is None or self.hashed < offset:
+            block = self.raw.read(1 << 20 if offset is None else min(1 << 20, offset - self.hashed))
+            if not block:
+                break
+            self.hash.update(block)
+            self.hashed += len(block)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        offset = offset + self.pos if whence == 1 else offset
+        if whence not in (0, 1):
+            raise io.UnsupportedOperation("seek from the end")
+        if offset > self.hashed:
+            self._hash_to(offset)
+        self.raw.seek(offset)
+        self.pos = offset
+        return offset
+
+    def tell(self) -> int:
+        return self.pos
 
     def read(self, size: int = -1) -> bytes:
         data = self.raw.read(size)
-        self.hash.update(data)
+        end = self.pos + len(data)
+        if end > self.hashed:  # pos <= hashed always: seeks fill gaps, reads are contiguous
+            self.hash.update(memoryview(data)[self.hashed - self.pos :])
+            self.hashed = end
+        self.pos = end
         return data
 
     def hexdigest(self) -> str:
-        """sha256 of the whole file: hashes what the tar reader left unread (the end-of-archive padding)."""
-        while block := self.raw.read(1 << 20):
-            self.hash.update(block)
+        """sha256 of the whole file (hashes what the tar reader left unread, e.g. the end-of-archive padding)."""
+        self._hash_to(None)
+        self.raw.seek(self.pos)
         return self.hash.hexdigest()
 
 
@@ -329,7 +358,8 @@ def iter_records(
 ) -> Iterator[tuple[str, dict[str, bytes]]]:
     """Records (key, {suffix: bytes}) of one shard, in order; any problem raises :class:`ShardError` naming the shard.
 
-    The file is read once, front to back; with ``sha256`` every byte is hashed on the way, and the last record is
+    The file is read once, front to back; with ``sha256`` every byte is hashed on the way (the members of dropped
+    records too, without decoding them), and the last record is
     yielded only after the whole file matched, so a consumer that keeps a shard's records until the end (stats,
     latents) never keeps those of a corrupted shard.  (Records before the last are yielded as they are read: a
     consumer that must not see any record of a corrupted shard calls :func:`verify_shard` first.)
@@ -349,8 +379,8 @@ def iter_records(
     held: tuple[str, dict[str, bytes]] | None = None  # the previous record, yielded once the next one starts
     try:
         with open(path, "rb") as raw:
-            reader = _HashingReader(raw)
-            with tarfile.open(fileobj=reader, mode="r|", bufsize=_TAR_BUFFER) as tar:
+            reader = _HashingReader(raw) if sha256 is not None else None
+            with tarfile.open(fileobj=reader or raw, mode="r:") as tar:
                 for info in tar:
                     if not info.isfile():
                         continue
@@ -374,7 +404,7 @@ def iter_records(
                 if held is not None:
                     yield held
                 held = None if dropping else _record(path, key, parts, require)
-            problem = None if sha256 is None else checksum_problem(path, reader.hexdigest(), sha256)
+            problem = None if reader is None else checksum_problem(path, reader.hexdigest(), sha256)
     except (tarfile.TarError, EOFError, OSError) as exc:
         raise ShardError(f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}{_changed(path, sha256)}")
     except ShardError as exc:

@@ -148,8 +148,8 @@ def benchmark_tasks() -> dict[str, BenchmarkTask]:
     """Every task of LIBERO's benchmark by name (its BDDL file's stem, also the stem of its ``*_demo.hdf5``).
 
     ``language`` is the prompt rollouts send (:class:`LiberoEnv` reads ``task.language`` the same way); it is
-    derived from the task name and differs from the BDDL file's ``(:language ...)`` text for most LIBERO-Spatial
-    and -Object tasks ("pick up the black bowl ..." vs "Pick the akita black bowl ...").
+    derived from the task name and differs from the BDDL file's ``(:language ...)`` text for every LIBERO-Spatial
+    and -Object task and half of the -Goal tasks ("pick up the black bowl ..." vs "Pick the akita black bowl ...").
     """
     import_libero()
     from libero.libero import benchmark
