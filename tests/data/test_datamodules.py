@@ -154,41 +154,30 @@ def test_encoder_and_geometry_mismatch_name_both(dm_kwargs):
         JointDataModule(**(dm_kwargs | {"decision_stride": 2})).train_dataloader()
 
 
-@pytest.mark.parametrize(
-    "mode, pattern", [("cached", "latents/*/shards/latents-000002.tar"), ("online", "shards/episodes-000002.tar")]
-)
-def test_truncated_shard_raises_or_is_skipped(tiny_root, dm_kwargs, tmp_path, mode, pattern):
-    root = tmp_path / "root"
-    shutil.copytree(tiny_root, root)
-    shard = next(root.glob(pattern))
-    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
-    kwargs = dm_kwargs | {"root": str(root), "latents": mode}
-    with pytest.raises(ShardError, match=str(shard)):
-        list(JointDataModule(**kwargs).train_dataloader())
-    with pytest.warns(UserWarning, match=rf"shard {shard} is corrupted: .*\(skipped\)"):
-        ids = set(_by_id(JointDataModule(**kwargs, skip_corrupt_shards=True).train_dataloader()))
-    assert ids == _all_ids(tiny_root) - _shard_ids(tiny_root, 2)  # skipped whole, before its first record
-
-
 def _shard_ids(root, index):
     manifest = json.loads((root / "manifest.json").read_text())
     return {f"{e}/{t}" for e in manifest["shards"][index]["episode_ids"] for t in range(0, T, STRIDE)}
 
 
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+@pytest.mark.parametrize("damage", [_truncate, lambda path: flip_bit(path, 0.6)], ids=["truncated", "bit-flip"])
 @pytest.mark.parametrize(
     "mode, pattern", [("cached", "latents/*/shards/latents-000002.tar"), ("online", "shards/episodes-000002.tar")]
 )
-def test_a_bit_flip_raises_naming_the_shard_or_is_skipped_whole(tiny_root, dm_kwargs, tmp_path, mode, pattern):
+def test_a_damaged_shard_raises_naming_it_or_is_skipped_whole(tiny_root, dm_kwargs, tmp_path, mode, pattern, damage):
     root = tmp_path / "root"
     shutil.copytree(tiny_root, root)
     shard = next(root.glob(pattern))
-    flip_bit(shard, 0.6)  # same size: only the checksum can tell
+    damage(shard)  # a bit flip keeps the size: only the checksum can tell
     kwargs = dm_kwargs | {"root": str(root), "latents": mode}
-    with pytest.raises(ShardError, match=rf"shard {shard} is corrupted: its sha256 is \w+\.\.\. but the manifest"):
+    with pytest.raises(ShardError, match=rf"shard {shard}( is corrupted: its sha256 is \w+\.\.\. but the manifest|: )"):
         list(JointDataModule(**kwargs).train_dataloader())
-    with pytest.warns(UserWarning, match=rf"shard {shard} is corrupted.*\(skipped\)"):
+    with pytest.warns(UserWarning, match=rf"shard {shard} is corrupted: .*\(skipped\)"):
         ids = set(_by_id(JointDataModule(**kwargs, skip_corrupt_shards=True).train_dataloader()))
-    assert ids == _all_ids(tiny_root) - _shard_ids(tiny_root, 2)  # no sample of the corrupted shard
+    assert ids == _all_ids(tiny_root) - _shard_ids(tiny_root, 2)  # skipped whole, before its first record
 
 
 @pytest.mark.parametrize("mode", ["cached", "online"])

@@ -176,4 +176,4 @@ def test_the_bad_input_table_in_the_docs_is_what_the_cases_print(tmp_path):
     cases = runpy.run_path(str(repo / "docs" / "integrity_cases.py"))
     doc = (repo / "docs" / "integrity.md").read_text()
     listed = doc[doc.index(cases["BEGIN"]) + len(cases["BEGIN"]) : doc.index(cases["END"])].strip()
-    assert cases["table"](tmp_path, cases["Cases"](tmp_path).rows()) == listed  # re-run: docs/integrity_cases.py --write
+    assert cases["table"](tmp_path, cases["Cases"](tmp_path).rows()) == listed  # else: integrity_cases.py --write
