@@ -15,8 +15,8 @@ One HDF5 file per instruction (``reach_the_red_cube_demo.hdf5``, ``reach_the_gre
 
 Observation t precedes action t (``frame_alignment = "observation_before_action"``: the observation the expert
 chose action t from; LIBERO's own files store the observation after each action instead).  Images are stored
-exactly as the policy sees them in the simulator (upright, ``image_orientation = "as_observed"``), unlike LIBERO's own files which are upside
-down.  Demonstration seeds are ``seed, seed + 1, ...``; evaluation seeds start at
+exactly as the policy sees them in the simulator (upright, ``image_orientation = "as_observed"``), unlike
+LIBERO's own files which are upside down.  Demonstration seeds are ``seed, seed + 1, ...``; evaluation seeds start at
 ``vjepa_wam.sim.demo.EVAL_SEED_OFFSET``, so no evaluation scene is a training scene.  Episodes whose expert
 fails are not written (the summary counts them).
 

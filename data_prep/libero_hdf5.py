@@ -12,8 +12,8 @@ What rollouts see decides three conversions, each recorded in the manifest (``so
 * **Prompt**: the benchmark's ``task.language`` (``vjepa_wam.sim.libero.benchmark_tasks``), which rollouts send;
   the task is the stem of ``data.attrs['bddl_file_name']`` (else of the file, less ``_demo``).  The BDDL text
   ``problem_info.language_instruction`` ("pick the akita black bowl ...") differs for every LIBERO-Spatial and
-  -Object task and half of the -Goal tasks; it is kept in each episode's ``source``, and is the prompt only for files that are no benchmark
-  task (the demo task's).
+  -Object task and half of the -Goal tasks; it is kept in each episode's ``source``, and is the prompt only for
+  files that are no benchmark task (the demo task's).
 * **Frame alignment**: frame t of an episode is the observation the policy chose action t from.  LIBERO's own
   files store the observation returned by each ``env.step(action)``, i.e. after its action (LIBERO's
   ``scripts/create_dataset.py``); the regenerated 256 px sets store it before.  The converter measures which, per

@@ -30,7 +30,8 @@ from lightning.pytorch.trainer.states import TrainerFn
 
 from vjepa_wam.sim import EvalSummary, list_episodes, run_evaluation
 from vjepa_wam.sim.base import EnvSpec
-from vjepa_wam.sim.evaluate import env_spec, is_lost, train_frame_sizes
+from vjepa_wam.sim.evaluate import env_spec, train_frame_sizes
+from vjepa_wam.sim.results import is_lost
 
 VIDEO_FPS = 10
 

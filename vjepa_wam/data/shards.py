@@ -405,16 +405,19 @@ def iter_records(
                     yield held
                 held = None if dropping else _record(path, key, parts, require)
             problem = None if reader is None else checksum_problem(path, reader.hexdigest(), sha256)
-    except (tarfile.TarError, EOFError, OSError) as exc:
-        raise ShardError(f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}{_changed(path, sha256)}")
-    except ShardError as exc:
-        raise ShardError(f"{exc}{_changed(path, sha256)}") from exc
-    if problem:
-        raise ShardError(problem)
-    if expected is not None and count != expected:
-        raise ShardError(f"truncated shard {path}: {count} records read, the manifest lists {expected}")
+    except (tarfile.TarError, EOFError, OSError, ShardError) as exc:
+        raise _read_error(path, exc, sha256) from exc
+    if problem or (expected is not None and count != expected):
+        raise ShardError(problem or f"truncated shard {path}: {count} records read, the manifest lists {expected}")
     if held is not None:
         yield held
+
+
+def _read_error(path: Path, exc: Exception, sha256: str | None) -> ShardError:
+    """A shard that could not be read, and whether it still is the file its manifest lists."""
+    if isinstance(exc, ShardError):
+        return ShardError(f"{exc}{_changed(path, sha256)}")
+    return ShardError(f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}{_changed(path, sha256)}")
 
 
 def _changed(path: Path, sha256: str | None) -> str:

@@ -18,7 +18,8 @@ from vjepa_wam.sim.base import (
     register_env,
     run_episode,
 )
-from vjepa_wam.sim.evaluate import EvalSummary, merge_results, run_evaluation, shard_episodes, summarize
+from vjepa_wam.sim.evaluate import EvalSummary, run_evaluation, shard_episodes
+from vjepa_wam.sim.results import merge_results, summarize
 
 __all__ = [
     "EnvSpec", "EpisodeOutcome", "EpisodeSpec", "EvalSummary", "Observation", "Policy", "PolicyRequest", "SimEnv",

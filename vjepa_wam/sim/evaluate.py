@@ -3,8 +3,8 @@
 ``run_evaluation`` keeps the policy in this (the trainer's) process.  Every round it waits for each busy
 worker to ask for an action chunk (or to finish), up to ``batch_window_s`` after the first message so a
 worker that is building its simulator does not stall the others, then calls ``policy.act`` once on all
-pending requests.  Each finished episode is appended to the JSONL at once (fsynced); a rerun skips the
-ids already there, so an interrupted evaluation resumes.
+pending requests.  Each finished episode is appended to the JSONL at once (fsynced, ``vjepa_wam.sim.results``); a
+rerun skips the ids already there, so an interrupted evaluation resumes.
 
 An episode lost to the simulator rather than decided by the policy (its worker crashed, did not answer within
 ``timeout_s``, or could not build the simulator) is an infrastructure failure: the worker is restarted and the
@@ -28,14 +28,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
 import re
 import selectors
 import sys
 import time
 import warnings
 from collections import defaultdict, deque
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,105 +43,10 @@ import numpy as np
 
 from vjepa_wam.io import write_video
 from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
-from vjepa_wam.sim.worker import WorkerDied, WorkerProcess
+from vjepa_wam.sim.results import append_result, is_lost, latest_records, merge_results, read_results, summarize
+from vjepa_wam.sim.worker import WorkerDied, WorkerProcess, query_env_spec
 
-RESULT_KEYS = ("episode_id", "suite", "task", "category", "seed", "init_state", "instruction", "success", "steps",
-               "seconds", "failure_reason", "lost", "infra_failures")
 VIDEO_FPS = 10
-
-
-# -- JSONL results ------------------------------------------------------------------------------------
-def read_results(path: str | Path) -> list[dict[str, Any]]:
-    """Records of a results JSONL (empty when missing).  A torn last line (interrupted write) is cut off."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    raw = path.read_bytes()
-    if raw and not raw.endswith(b"\n"):
-        raw = raw[: raw.rfind(b"\n") + 1]
-        with open(path, "r+b") as handle:
-            handle.truncate(len(raw))
-    records = []
-    for number, line in enumerate(raw.decode().splitlines(), start=1):
-        if line.strip():
-            try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError as err:
-                raise ValueError(f"{path}:{number}: not a JSON record ({err})") from err
-    return records
-
-
-def append_result(path: Path, record: Mapping[str, Any]) -> None:
-    with open(path, "a") as handle:
-        handle.write(json.dumps(dict(record), sort_keys=True) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
-
-
-# -- tables --------------------------------------------------------------------------------------------
-def is_lost(record: Mapping[str, Any]) -> bool:
-    """An episode the simulator lost on every attempt (no policy outcome).  Records written before episodes
-    could be lost have no ``lost`` key: they are policy outcomes."""
-    return bool(record.get("lost", False))
-
-
-def _rate(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Success over the policy outcomes; ``lost`` episodes are counted apart."""
-    decided = [r for r in records if not is_lost(r)]
-    successes = sum(bool(r["success"]) for r in decided)
-    return {"episodes": len(decided), "successes": successes,
-            "success_rate": successes / len(decided) if decided else 0.0, "lost": len(records) - len(decided)}
-
-
-def _group(records: Iterable[Mapping[str, Any]], key: Any) -> dict[str, list[Mapping[str, Any]]]:
-    groups: dict[str, list[Mapping[str, Any]]] = defaultdict(list)
-    for record in records:
-        name = key(record)
-        if name:
-            groups[name].append(record)
-    return dict(sorted(groups.items()))
-
-
-def summarize(records: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
-    """Success tables: pooled, per suite (with the mean of its task rates), per task, per category.
-
-    ``task_mean`` is the macro average over tasks (LIBERO suites, RoboCasa-GR1); ``success_rate`` pools
-    episodes (LIBERO-Plus overall).  They agree when every task has the same number of episodes.  Both count
-    policy outcomes only; ``lost`` counts the episodes the simulator lost (a task with no outcome is left out of
-    ``task_mean``).
-    """
-    records = list(records)
-    per_task = {name: _rate(group) for name, group in _group(records, lambda r: f"{r['suite']}/{r['task']}").items()}
-    per_suite = {}
-    for suite, group in _group(records, lambda r: r["suite"]).items():
-        tasks = [per_task[f"{suite}/{t}"] for t in sorted({r["task"] for r in group})]
-        per_suite[suite] = {**_rate(group), "task_mean": _task_mean(tasks)}
-    return {
-        "pooled": {**_rate(records), "task_mean": _task_mean(list(per_task.values()))},
-        "per_suite": per_suite,
-        "per_task": per_task,
-        "per_category": {name: _rate(group) for name, group in _group(records, lambda r: r.get("category")).items()},
-    }
-
-
-def _task_mean(tasks: Sequence[Mapping[str, Any]]) -> float:
-    rates = [t["success_rate"] for t in tasks if t["episodes"]]
-    return float(np.mean(rates)) if rates else 0.0
-
-
-def _dedupe(records: Iterable[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
-    latest = {r["episode_id"]: r for r in records}  # a rerun episode keeps its last record
-    return [latest[k] for k in sorted(latest)]
-
-
-def merge_results(paths: Iterable[str | Path]) -> dict[str, Any]:
-    """Tables of the union of several JSONL files (shards), identical to those of one unsharded run."""
-    records: list[Mapping[str, Any]] = []
-    for path in paths:
-        if not Path(path).exists():
-            raise FileNotFoundError(f"results file {path} does not exist")
-        records.extend(read_results(path))
-    return summarize(_dedupe(records))
 
 
 # -- sharding --------------------------------------------------------------------------------------------
@@ -387,27 +291,8 @@ def env_spec(env_name: str, env_kwargs: Mapping[str, Any] | None, log_path: Path
     """The :class:`EnvSpec` of a suite's simulator with ``env_kwargs`` (and ``episode``'s own), asked of a worker
     subprocess: the simulator may need its own interpreter and is never imported here."""
     kwargs = {**(env_kwargs or {}), **(episode.env_kwargs if episode else {})}
-    worker = WorkerProcess(python, log_path)
-    worker.start()
-    try:
-        worker.send({"cmd": "spec", "target": env_entry(env_name).target, "env_kwargs": kwargs})
-        deadline = time.monotonic() + timeout_s
-        with selectors.DefaultSelector() as selector:
-            selector.register(worker.fileno(), selectors.EVENT_READ)
-            message = None
-            while message is None and time.monotonic() < deadline:
-                if selector.select(timeout=max(deadline - time.monotonic(), 0.0)):
-                    message = worker.poll_message()
-    except WorkerDied as err:
-        raise RuntimeError(f"{env_name}: the worker asked for the simulator's spec died: {err}") from err
-    finally:
-        worker.close()
-    if message is None:
-        raise RuntimeError(f"{env_name}: no simulator spec within {timeout_s:.0f}s (worker log: {log_path})")
-    if message.get("type") != "spec":
-        raise RuntimeError(f"{env_name}: the simulator could not be built: "
-                           + str(message.get("error", message)).strip().splitlines()[-1])
-    return EnvSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in message["spec"].items()})
+    fields = query_env_spec(env_entry(env_name).target, kwargs, python, log_path, timeout_s)
+    return EnvSpec(**{k: tuple(v) if isinstance(v, list) else v for k, v in fields.items()})
 
 
 def write_rollout_video(path: Path, frames_THWC: np.ndarray, fps: int) -> None:
@@ -458,7 +343,7 @@ def run_evaluation(
     out.parent.mkdir(parents=True, exist_ok=True)
     if retries < 0:
         raise ValueError(f"retries={retries}: expected >= 0 (runs again of an episode lost to the simulator)")
-    done = {r["episode_id"] for r in _dedupe(read_results(out)) if not is_lost(r)}  # lost ones: run again
+    done = {r["episode_id"] for r in latest_records(read_results(out)) if not is_lost(r)}  # lost ones: run again
     queue = deque(e for e in episodes if e.episode_id not in done)
     state = _Evaluation(env_entry(env_name).target, env_kwargs or {}, out, timeout_s,
                         {e.episode_id for e in episodes[:video_episodes]}, out.parent / "videos", queue, retries,
@@ -471,7 +356,7 @@ def run_evaluation(
         for slot in slots:
             slot.worker.close()
     wanted = set(ids)
-    records = [r for r in _dedupe(read_results(out)) if r["episode_id"] in wanted]
+    records = [r for r in latest_records(read_results(out)) if r["episode_id"] in wanted]
     return EvalSummary(summarize(records), [dict(r) for r in records], time.monotonic() - start, out, state.videos)
 
 

@@ -21,6 +21,7 @@ import dataclasses
 import json
 import os
 import pickle
+import selectors
 import signal
 import struct
 import subprocess
@@ -346,3 +347,32 @@ class WorkerProcess:
 
 if __name__ == "__main__":
     main()
+
+
+def query_env_spec(target: str, env_kwargs: Mapping[str, Any], python: str | None, log_path: Path,
+                   timeout_s: float = 600.0) -> dict[str, Any]:
+    """The fields of the ``EnvSpec`` of ``target(**env_kwargs)``, built in a worker of ``python`` that then exits.
+
+    Raises RuntimeError naming the target when the simulator cannot be built, the worker dies or does not answer.
+    """
+    worker = WorkerProcess(python, log_path)
+    worker.start()
+    message = None
+    try:
+        worker.send({"cmd": "spec", "target": target, "env_kwargs": dict(env_kwargs)})
+        deadline = time.monotonic() + timeout_s
+        with selectors.DefaultSelector() as selector:
+            selector.register(worker.fileno(), selectors.EVENT_READ)
+            while message is None and time.monotonic() < deadline:
+                if selector.select(timeout=max(deadline - time.monotonic(), 0.0)):
+                    message = worker.poll_message()
+    except WorkerDied as err:
+        raise RuntimeError(f"{target}: the worker asked for the simulator's spec died: {err}") from err
+    finally:
+        worker.close()
+    if message is None:
+        raise RuntimeError(f"{target}: no simulator spec within {timeout_s:.0f}s (worker log: {log_path})")
+    if message.get("type") != "spec":
+        error = str(message.get("error", message)).strip().splitlines()[-1]
+        raise RuntimeError(f"{target}: the simulator could not be built: {error}")
+    return message["spec"]
