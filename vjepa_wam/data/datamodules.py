@@ -75,7 +75,8 @@ class WAMDataModule(L.LightningDataModule):
         action_stride: frames between consecutive chunk steps.
         normalization: ``quantile`` (LIBERO) or ``minmax`` (GR-1).
         augment: one crop (95-100% area) + rotation (+/-3 deg) per clip (online mode, training only).
-        skip_corrupt_shards: warn and skip unreadable shards instead of raising.
+        skip_corrupt_shards: warn and skip shards that fail their manifest sha256 or cannot be read (each is verified
+            before its first record is read), instead of raising naming the shard.
         with_actions: yield ACTIONS / ACTION_MASK (joint training) or not (pretraining).
     """
 
