@@ -27,8 +27,8 @@ def _convert(source, args: argparse.Namespace) -> dict:
         shuffle_seed=args.shuffle_seed,
     )
     print(
-        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) in {len(m['shards'])} "
-        f"shards to {args.out}"
+        f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) "
+        f"in {len(m['shards'])} shards to {args.out}"
     )
     return m
 
@@ -122,7 +122,8 @@ def _add_conversion_args(p: argparse.ArgumentParser) -> None:
         "--frame-codec",
         choices=("npy", "mp4"),
         default="npy",
-        help="per-view frame storage: npy (raw uint8, lossless, default) or mp4 (H.264 CRF 18, lossy, several times smaller)",
+        help="per-view frame storage: npy (raw uint8, lossless, default) or mp4 (H.264 CRF 18, lossy, several times "
+        "smaller)",
     )
 
 

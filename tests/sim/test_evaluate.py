@@ -80,6 +80,7 @@ def test_an_episode_lost_on_every_attempt_is_reported_apart_from_policy_failures
     assert len(read_results(tmp_path / "r.jsonl")) == 5  # one new record: the other three were kept
 
 
+@pytest.mark.integration
 def test_hung_worker_times_out_and_env_errors_fail_only_their_episode(tmp_path):
     episodes = CountingEnv.episodes(tasks=["a"], episodes_per_task=4)
     summary = run_evaluation(TARGET, {"hang_seed": 1, "error_seed": 2}, episodes, ConstantPolicy(), num_workers=1,
