@@ -18,7 +18,7 @@ from collections.abc import Sequence
 from vjepa_wam.data.samples import CLIP_OFFSETS_LIBERO, SampleSpec
 
 
-def _convert(source, args: argparse.Namespace) -> None:
+def _convert(source, args: argparse.Namespace) -> dict:
     """Writes ``source`` with the options of :func:`_add_conversion_args` and reports what was written."""
     from data_prep.shards import write_dataset
 
@@ -30,13 +30,26 @@ def _convert(source, args: argparse.Namespace) -> None:
         f"wrote {m['episodes']} episodes ({m['frames']} frames, {len(m['skipped'])} skipped) "
         f"in {len(m['shards'])} shards to {args.out}"
     )
+    return m
+
+
+def _note_paper_set(manifest: dict) -> None:
+    from data_prep.libero_hdf5 import paper_set_note
+
+    note = paper_set_note(manifest)
+    if note:
+        print(note, file=sys.stderr)
 
 
 def _libero_hdf5(args: argparse.Namespace) -> None:
     from data_prep.libero_hdf5 import LiberoHDF5Source
 
-    source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps)
-    _convert(source, args)
+    source = LiberoHDF5Source(args.src, views=tuple(args.views), fps=args.fps, frame_alignment=args.frame_alignment)
+    manifest = _convert(source, args)
+    prompts = manifest["source"]["prompts"]
+    print(f"prompts: {prompts['benchmark_files']} files from LIBERO's benchmark task.language, "
+          f"{prompts['bddl_text_files']} from their problem_info (no benchmark task)")
+    _note_paper_set(manifest)
 
 
 def _lerobot(args: argparse.Namespace) -> None:
@@ -50,15 +63,19 @@ def _lerobot(args: argparse.Namespace) -> None:
         action_key=args.action_key,
         view_names=args.view_names,
         fps_rtol=args.fps_rtol,
+        fps=args.fps,
     )
-    _convert(source, args)
+    manifest = _convert(source, args)
+    if args.preset == "libero":
+        _note_paper_set(manifest)
 
 
 def _stats(args: argparse.Namespace) -> None:
     from data_prep.stats import compute_stats
 
-    s = compute_stats(args.root)
-    print(f"stats over {s['frames']} frames of {s['episodes']} episodes -> {args.root}/stats.json")
+    s = compute_stats(args.root, skip_corrupt=args.skip_corrupt_shards)
+    skipped = f" ({len(s['skipped_shards'])} corrupt shards skipped)" if s["skipped_shards"] else ""
+    print(f"stats over {s['frames']} frames of {s['episodes']} episodes{skipped} -> {args.root}/stats.json")
 
 
 def _text(args: argparse.Namespace) -> None:
@@ -83,9 +100,11 @@ def _latents(args: argparse.Namespace) -> None:
         spec=spec,
         views=args.views,
         image_size=args.image_size,
+        skip_corrupt=args.skip_corrupt_shards,
     )
     manifest = json.loads((out / "manifest.json").read_text())
-    print(f"{manifest['samples']} samples, {manifest['bytes_per_sample'] / 1e6:.3f} MB per sample -> {out}")
+    skipped = f" ({len(manifest['skipped_shards'])} corrupt shards skipped)" if manifest["skipped_shards"] else ""
+    print(f"{manifest['samples']} samples{skipped}, {manifest['bytes_per_sample'] / 1e6:.3f} MB per sample -> {out}")
 
 
 def _add_conversion_args(p: argparse.ArgumentParser) -> None:
@@ -119,12 +138,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_libero_hdf5(sub) -> None:
-    p = sub.add_parser("libero-hdf5", help="convert original LIBERO HDF5 demonstrations to episode shards")
+    p = sub.add_parser("libero-hdf5", help="convert LIBERO HDF5 demonstrations to episode shards")
     p.add_argument("--src", required=True, help="a LIBERO *.hdf5 file or a directory searched recursively")
     p.add_argument(
         "--views", nargs="+", default=["agentview_rgb", "eye_in_hand_rgb"], help="obs image keys, in model order"
     )
     p.add_argument("--fps", type=float, default=20.0, help="control rate in Hz (LIBERO: 20)")
+    p.add_argument(
+        "--frame-alignment", choices=("auto", "observation_after_action", "observation_before_action"), default="auto",
+        help="how the files store each observation relative to its action; auto: measured per file from "
+        "obs/joint_states and data/demo_i/states (LIBERO's own files: after, shifted by one step on conversion)",
+    )
     _add_conversion_args(p)
     p.set_defaults(func=_libero_hdf5)
 
@@ -146,6 +170,11 @@ def _add_lerobot(sub) -> None:
     p.add_argument(
         "--fps-rtol", type=float, default=0.05, help="tolerated relative declared-vs-measured fps difference"
     )
+    p.add_argument(
+        "--fps", type=float, default=None,
+        help="the data's true rate in Hz, overriding meta/info.json (LeRobot LIBERO ports declare 10 for 20 Hz "
+        "data); the manifest records the override",
+    )
     _add_conversion_args(p)
     p.set_defaults(func=_lerobot)
 
@@ -153,6 +182,7 @@ def _add_lerobot(sub) -> None:
 def _add_stats(sub) -> None:
     p = sub.add_parser("stats", help="per-dimension action/state mean, std, min, max, q01, q99 -> ROOT/stats.json")
     p.add_argument("--root", required=True, help="converted dataset root")
+    _add_skip_corrupt(p)
     p.set_defaults(func=_stats)
 
 
@@ -193,7 +223,16 @@ def _add_latents(sub) -> None:
     p.add_argument("--chunk", type=int, default=32, help="action-chunk length stored per sample (0: none)")
     p.add_argument("--action-stride", type=int, default=1, help="frames between chunk steps")
     p.add_argument("--views", nargs="+", default=None, help="views in model order (default: all stored)")
+    _add_skip_corrupt(p)
     p.set_defaults(func=_latents)
+
+
+def _add_skip_corrupt(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--skip-corrupt-shards", action="store_true",
+        help="report and leave out episode shards that fail their manifest sha256 or cannot be read, instead of "
+        "stopping at the first",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
