@@ -477,7 +477,7 @@ def write_foreign_tar(path: str | Path) -> None:
 
 def relist_shard(root: str | Path, shard_path: str) -> None:
     """Rewrites the manifest's sha256 and size of one shard, so that a foreign tar is listed as if it were it."""
-    from vjepa_wam.data.shards import sha256_file
+    from vjepa_wam.io import sha256_file
 
     root = Path(root)
     manifest = json.loads((root / "manifest.json").read_text())

@@ -64,7 +64,7 @@ def test_per_category_and_pooled_aggregation(tmp_path):
         records.append({"episode_id": e.episode_id, "suite": e.suite, "task": e.task, "category": e.category,
                         "success": success})
     tables = summarize(records)
-    assert tables["per_category"]["camera"] == {"episodes": 4, "successes": 0, "success_rate": 0.0}
+    assert tables["per_category"]["camera"] == {"episodes": 4, "successes": 0, "success_rate": 0.0, "lost": 0}
     assert tables["per_category"]["layout"]["success_rate"] == 1.0
     expected = sum(r["success"] for r in records) / len(records)
     assert tables["pooled"]["success_rate"] == expected and tables["pooled"]["episodes"] == 28
