@@ -5,13 +5,14 @@ so a reader, a crash or a second process never sees a half-written file: the tem
 target's directory (the rename stays on one file system, hence atomic), carries the writer's pid (two processes
 writing the same file never share a temporary file), is flushed to disk before the rename and removed when the
 write fails.  :func:`write_video` is the one MP4 encoder (episode shards, rollout videos, synthetic LeRobot
-datasets).  This module imports nothing else of ``vjepa_wam``.
+datasets); :func:`sha256_file` the one streamed file hash.  This module imports nothing else of ``vjepa_wam``.
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Iterator, Mapping
@@ -40,6 +41,15 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+    """Hex sha256 of a file, streamed."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
 
 
 def write_bytes_atomic(path: str | Path, data: bytes) -> Path:

@@ -8,6 +8,7 @@ import shutil
 import pytest
 import torch
 
+from data_prep.synthetic import flip_bit, relist_shard, write_foreign_tar
 from vjepa_wam import constants as K
 from vjepa_wam.data.datamodules import JointDataModule, PretrainDataModule
 from vjepa_wam.data.shards import ShardError
@@ -143,27 +144,49 @@ def test_facts_and_env_root(tiny_root, dm_kwargs, monkeypatch):
 
 
 def test_encoder_and_geometry_mismatch_name_both(dm_kwargs):
-    with pytest.raises(ValueError, match="vjepa2_tiny.*caches found were built by.*vjepa2_1_tiny"):
+    with pytest.raises(ValueError, match="init_args.encoder 'vjepa2_tiny'.*caches found were built by.*vjepa2_1_tiny"):
         JointDataModule(**(dm_kwargs | {"encoder": "vjepa2_tiny"})).train_dataloader()
-    with pytest.raises(ValueError, match="built by encoder .*'weights': None.*the model uses .*'weights': 'ckpt.pt'"):
+    with pytest.raises(FileNotFoundError, match="model.init_args.encoder_weights: weights 'ckpt.pt': no such file"):
         JointDataModule(**(dm_kwargs | {"encoder_weights": "ckpt.pt"})).train_dataloader()
-    with pytest.raises(ValueError, match="chunk/action_stride 16/1 vs cached 8/1"):
+    with pytest.raises(ValueError, match="model.init_args.chunk 16 is longer than the cached chunk 8"):
         JointDataModule(**(dm_kwargs | {"chunk": 16})).train_dataloader()
-    with pytest.raises(ValueError, match="decision_stride 2 is not a multiple"):
+    with pytest.raises(ValueError, match="data.init_args.decision_stride 2 is not a multiple of the cached 4"):
         JointDataModule(**(dm_kwargs | {"decision_stride": 2})).train_dataloader()
 
 
+def _shard_ids(root, index):
+    manifest = json.loads((root / "manifest.json").read_text())
+    return {f"{e}/{t}" for e in manifest["shards"][index]["episode_ids"] for t in range(0, T, STRIDE)}
+
+
+def _truncate(path):
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+@pytest.mark.parametrize("damage", [_truncate, lambda path: flip_bit(path, 0.6)], ids=["truncated", "bit-flip"])
 @pytest.mark.parametrize(
     "mode, pattern", [("cached", "latents/*/shards/latents-000002.tar"), ("online", "shards/episodes-000002.tar")]
 )
-def test_truncated_shard_raises_or_is_skipped(tiny_root, dm_kwargs, tmp_path, mode, pattern):
+def test_a_damaged_shard_raises_naming_it_or_is_skipped_whole(tiny_root, dm_kwargs, tmp_path, mode, pattern, damage):
     root = tmp_path / "root"
     shutil.copytree(tiny_root, root)
     shard = next(root.glob(pattern))
-    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size // 2])
+    damage(shard)  # a bit flip keeps the size: only the checksum can tell
     kwargs = dm_kwargs | {"root": str(root), "latents": mode}
-    with pytest.raises(ShardError, match=str(shard)):
+    with pytest.raises(ShardError, match=rf"shard {shard}( is corrupted: its sha256 is \w+\.\.\. but the manifest|: )"):
         list(JointDataModule(**kwargs).train_dataloader())
-    with pytest.warns(UserWarning, match="truncated"):
+    with pytest.warns(UserWarning, match=rf"shard {shard} is corrupted: .*\(skipped\)"):
         ids = set(_by_id(JointDataModule(**kwargs, skip_corrupt_shards=True).train_dataloader()))
-    assert ids < _all_ids(tiny_root) and len(ids) >= 5 * (T // STRIDE)
+    assert ids == _all_ids(tiny_root) - _shard_ids(tiny_root, 2)  # skipped whole, before its first record
+
+
+@pytest.mark.parametrize("mode", ["cached", "online"])
+def test_a_foreign_tar_among_the_shards_names_the_file_and_what_is_missing(tiny_root, dm_kwargs, tmp_path, mode):
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    directory = next((root / "latents").iterdir()) if mode == "cached" else root
+    name = "latents-000001.tar" if mode == "cached" else "episodes-000001.tar"
+    write_foreign_tar(directory / "shards" / name)
+    relist_shard(directory, f"shards/{name}")
+    with pytest.raises(ShardError, match=rf"shard {directory / 'shards' / name}: record 'readme' has no meta.json"):
+        list(JointDataModule(**(dm_kwargs | {"root": str(root), "latents": mode})).train_dataloader())

@@ -9,6 +9,7 @@ projector); those are declared per family as skipped prefixes, never guessed.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from vjepa_wam.io import atomic_path
+from vjepa_wam.io import atomic_path, sha256_file
 
 SAFETENSORS_INDEXES = ("model.safetensors.index.json", "diffusion_pytorch_model.safetensors.index.json")
 SAFETENSORS_FILES = ("model.safetensors", "diffusion_pytorch_model.safetensors")
@@ -168,3 +169,31 @@ def atomic_save(obj: object, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:
         torch.save(obj, tmp)
+
+
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _file_digest(path: Path) -> str:
+    stat = path.stat()
+    memo = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if memo not in _DIGESTS:
+        _DIGESTS[memo] = sha256_file(path, chunk=1 << 23)
+    return _DIGESTS[memo]
+
+
+def weights_digest(weights: str | None) -> str | None:
+    """sha256 of the weights' content (a file; a directory: its files' names and digests), None without weights.
+
+    What a latent cache and a checkpoint compare, so that a moved or renamed file is the same encoder and a replaced
+    file at the same path is not.  Memoized per (path, size, mtime) within a process.
+    """
+    if weights is None:
+        return None
+    path = resolve_weights(weights)
+    if path.is_file():
+        return _file_digest(path)
+    h = hashlib.sha256()
+    for f in sorted(p for p in path.rglob("*") if p.is_file()):
+        h.update(f"{f.relative_to(path).as_posix()}\0{_file_digest(f)}\n".encode())
+    return h.hexdigest()
