@@ -145,6 +145,20 @@ def data_section_links(args: list[str]) -> dict[str, tuple[object, str]]:
     return given
 
 
+def _own_error(err: BaseException) -> BaseException | None:
+    """The first exception in ``err``'s chain raised by this package's code (its innermost frame is ours)."""
+    package = str(Path(__file__).resolve().parent)
+    seen: BaseException | None = err
+    while seen is not None:
+        tb = seen.__traceback__
+        while tb is not None and tb.tb_next is not None:
+            tb = tb.tb_next
+        if tb is not None and str(Path(tb.tb_frame.f_code.co_filename).resolve()).startswith(package):
+            return seen
+        seen = seen.__cause__ or seen.__context__
+    return None
+
+
 def _make_cli_class():
     from lightning.pytorch.cli import LightningCLI
 
@@ -167,12 +181,10 @@ def _make_cli_class():
             try:
                 super().instantiate_classes()
             except ValueError as err:
-                inner = err
-                while isinstance(inner.__cause__ or inner.__context__, (ValueError, FileNotFoundError)):
-                    inner = inner.__cause__ or inner.__context__
-                if inner is err:
+                ours = _own_error(err)
+                if ours is None or ours is err:
                     raise
-                raise inner from None
+                raise ours from None
 
         def before_instantiate_classes(self) -> None:
             """Refuse a data-section value for a linked field that differs from the model's (it would be replaced)."""

@@ -147,3 +147,37 @@ def test_latent_cache_identity_is_the_weights_content(run_fit, refused, root, tm
     _weights(good, seed=1)  # replaced in place: the same path, other weights
     refused(ValueError, r"latent cache .* was built by encoder .*'weights_sha256': '[0-9a-f]{64}'.* but the model "
             r"uses", JOINT, root, tmp_path / "runs3", *PLAIN_DATA, "--model.init_args.encoder_weights", str(good))
+
+
+def test_latents_of_another_width_are_refused_by_their_recorded_shape(refused, root, tmp_path):
+    import json
+
+    (manifest_path,) = root.glob("latents/vjepa2_1_tiny-*/manifest.json")
+    manifest = json.loads(manifest_path.read_text())
+    manifest["shapes"]["context"][-1] = 32  # as a foreign cache of a 32-wide encoder would record
+    manifest_path.write_text(json.dumps(manifest))
+    refused(ValueError, r"latent cache .* holds context latents \[128, 32\] but model.init_args.encoder "
+            r"'vjepa2_1_tiny' .* gives \[128, 64\]: rebuild the cache", JOINT, root, tmp_path / "runs", *PLAIN_DATA)
+
+
+def test_outside_the_cli_the_module_compares_what_the_links_would_set(tiny_root):
+    import lightning as L
+
+    from vjepa_wam.data.datamodules import JointDataModule
+    from vjepa_wam.modules import WorldActionTraining
+
+    model = WorldActionTraining(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=16,
+                                views=["wrist", "agentview"])
+    trainer = L.Trainer(accelerator="cpu", max_steps=1, logger=False, enable_checkpointing=False,
+                        enable_progress_bar=False, enable_model_summary=False)
+    online = JointDataModule(root=str(tiny_root), latents="online", encoder="vjepa2_1_tiny", text_encoder="tiny_text",
+                             chunk=16, decision_stride=4, batch_size=2, num_workers=0)
+    with pytest.raises(ValueError, match=r"model.init_args.views \['wrist', 'agentview'\] but the data yields "
+                                         r"\['agentview', 'wrist'\]: rollouts would feed each camera"):
+        trainer.fit(model, datamodule=online)
+    other = JointDataModule(root=str(tiny_root), latents="online", encoder="vjepa2_tiny", text_encoder="tiny_text",
+                            chunk=16, decision_stride=4, batch_size=2, num_workers=0, views=["wrist", "agentview"])
+    with pytest.raises(ValueError, match=r"data.init_args.encoder 'vjepa2_tiny' differs from model.init_args.encoder "
+                                         r"'vjepa2_1_tiny': the data section follows the model section"):
+        trainer.fit(model, datamodule=other)
+    assert trainer.global_step == 0
