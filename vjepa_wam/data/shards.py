@@ -27,10 +27,10 @@ import io
 import json
 import re
 import tarfile
-import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -38,6 +38,7 @@ from vjepa_wam.io import atomic_path, sha256_file, write_video
 
 EPISODE_FORMAT = "vjepa_wam.episodes/1"
 META, ACTIONS, STATE = "meta.json", "actions.npy", "state.npy"
+EPISODE_MEMBERS = (META, ACTIONS, STATE)  # every episode record has these (and one member per view)
 RESERVED_VIEW_NAMES = ("meta", "actions", "state")
 _KEY_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 _VIEW_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
@@ -194,23 +195,36 @@ def encode_episode(episode: Episode, codec: str = "npy") -> list[tuple[str, byte
     return members
 
 
-def decode_episode(key: str, parts: dict[str, bytes], views: list[str] | None = None) -> Episode:
-    """Episode from its tar members (suffix -> bytes); ``views`` selects and orders the camera views."""
-    meta = json.loads(parts[META])
-    dec = frame_codec(meta["frame_codec"])
-    wanted = meta["views"] if views is None else views
-    missing = [v for v in wanted if f"{v}.{dec.suffix}" not in parts]
-    if missing:
-        raise ShardError(f"episode {key}: views {missing} missing (stored views: {meta['views']})")
-    return Episode(
-        episode_id=meta["episode_id"],
-        frames={v: dec.decode(parts[f"{v}.{dec.suffix}"]) for v in wanted},
-        actions=npy_load(parts[ACTIONS]),
-        state=npy_load(parts[STATE]),
-        instructions=list(meta["instructions"]),
-        fps=float(meta["fps"]),
-        source=meta.get("source", {}),
-    )
+def decode_episode(
+    key: str, parts: dict[str, bytes], views: list[str] | None = None, shard: str | Path = ""
+) -> Episode:
+    """Episode from its tar members (suffix -> bytes); ``views`` selects and orders the camera views.
+
+    A record that does not decode raises :class:`ShardError` naming ``shard``, the record and what is wrong.
+    """
+    where = f"shard {shard}: episode {key}" if shard else f"episode {key}"
+    try:
+        meta = json.loads(parts[META])
+        dec = frame_codec(meta["frame_codec"])
+        wanted = meta["views"] if views is None else views
+        missing = [v for v in wanted if f"{v}.{dec.suffix}" not in parts]
+        if missing:
+            raise ShardError(f"{where}: views {missing} missing (stored views: {meta['views']})")
+        return Episode(
+            episode_id=meta["episode_id"],
+            frames={v: dec.decode(parts[f"{v}.{dec.suffix}"]) for v in wanted},
+            actions=npy_load(parts[ACTIONS]),
+            state=npy_load(parts[STATE]),
+            instructions=list(meta["instructions"]),
+            fps=float(meta["fps"]),
+            source=meta.get("source", {}),
+        )
+    except ShardError:
+        raise
+    except KeyError as exc:
+        raise ShardError(f"{where}: {exc} missing (members: {sorted(parts)})") from exc
+    except ValueError as exc:  # a member that is not what its suffix says (npy header, JSON, video stream)
+        raise ShardError(f"{where}: {type(exc).__name__}: {exc}") from exc
 
 
 # -- deterministic tar writing --------------------------------------------------------------------------
@@ -240,77 +254,199 @@ def split_member(name: str) -> tuple[str, str]:
     return key, suffix
 
 
+class _HashingReader:
+    """A read-only file that feeds every byte of the file to sha256 exactly once, in order, whatever is read.
+
+    The tar reader reads members and seeks past the ones it drops; a seek beyond the bytes hashed so far reads
+    (and hashes) the gap first, so the hash always covers a prefix of the file and :meth:`hexdigest` finishes it.
+    """
+
+    def __init__(self, raw: BinaryIO) -> None:
+        self.raw, self.hash, self.pos, self.hashed = raw, hashlib.sha256(), 0, 0
+
+    def _hash_to(self, offset: int | None) -> None:
+        self.raw.seek(self.hashed)
+        while offset is None or self.hashed < offset:
+            block = self.raw.read(1 << 20 if offset is None else min(1 << 20, offset - self.hashed))
+            if not block:
+                break
+            self.hash.update(block)
+            self.hashed += len(block)
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        offset = offset + self.pos if whence == 1 else offset
+        if whence not in (0, 1):
+            raise io.UnsupportedOperation("seek from the end")
+        if offset > self.hashed:
+            self._hash_to(offset)
+        self.raw.seek(offset)
+        self.pos = offset
+        return offset
+
+    def tell(self) -> int:
+        return self.pos
+
+    def read(self, size: int = -1) -> bytes:
+        data = self.raw.read(size)
+        end = self.pos + len(data)
+        if end > self.hashed:  # pos <= hashed always: seeks fill gaps, reads are contiguous
+            self.hash.update(memoryview(data)[self.hashed - self.pos :])
+            self.hashed = end
+        self.pos = end
+        return data
+
+    def hexdigest(self) -> str:
+        """sha256 of the whole file (hashes what the tar reader left unread, e.g. the end-of-archive padding)."""
+        self._hash_to(None)
+        self.raw.seek(self.pos)
+        return self.hash.hexdigest()
+
+
+def checksum_problem(path: str | Path, actual: str, expected: str) -> str | None:
+    """The one message for a shard whose sha256 is not the manifest's (None when they agree)."""
+    if actual == expected:
+        return None
+    return (
+        f"shard {path} is corrupted: its sha256 is {actual[:12]}... but the manifest lists {expected[:12]}... (the "
+        "file changed after it was written). Re-copy it, or re-run the vjepa-wam-prep command that wrote it (it "
+        "rewrites shards that fail their checksum); skip_corrupt_shards=True (--skip-corrupt-shards) skips it instead"
+    )
+
+
+def verify_shard(path: str | Path, sha256: str) -> str | None:
+    """Reads the whole shard once: None if its sha256 is ``sha256``, else the problem (see :func:`checksum_problem`)."""
+    try:
+        return checksum_problem(path, sha256_file(path), sha256)
+    except OSError as exc:
+        return f"shard {path} cannot be read: {exc}"
+
+
+def _record(path: Path, key: str, parts: dict[str, bytes], require: Sequence[str]) -> tuple[str, dict[str, bytes]]:
+    missing = [m for m in require if m not in parts]
+    if missing:
+        raise ShardError(
+            f"shard {path}: record {key!r} has no {', '.join(missing)} (its members: "
+            f"{', '.join(f'{key}.{s}' for s in sorted(parts)) or 'none'}): not a shard written by vjepa-wam-prep"
+        )
+    return key, parts
+
+
+def _keep(keep: Callable[[dict], bool], path: Path, key: str, data: bytes) -> bool:
+    try:
+        return keep(json.loads(data))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ShardError(f"shard {path}: record {key!r}: {META} is not JSON ({exc})") from exc
+    except KeyError as exc:
+        raise ShardError(f"shard {path}: record {key!r}: {META} has no field {exc}") from exc
+
+
 def iter_records(
     path: str | Path,
     keep: Callable[[dict], bool] | None = None,
     expected: int | None = None,
-    skip_corrupt: bool = False,
+    sha256: str | None = None,
+    require: Sequence[str] = (META,),
 ) -> Iterator[tuple[str, dict[str, bytes]]]:
-    """Records (key, {suffix: bytes}) of one shard, in order.
+    """Records (key, {suffix: bytes}) of one shard, in order; any problem raises :class:`ShardError` naming the shard.
+
+    The file is read once, front to back; with ``sha256`` every byte is hashed on the way (the members of dropped
+    records too, without decoding them), and the last record is
+    yielded only after the whole file matched, so a consumer that keeps a shard's records until the end (stats,
+    latents) never keeps those of a corrupted shard.  (Records before the last are yielded as they are read: a
+    consumer that must not see any record of a corrupted shard calls :func:`verify_shard` first.)
 
     Args:
         path: the shard.
         keep: called with a record's decoded ``meta.json`` (its first member); records it rejects
-            are skipped without reading their other members.
+            are skipped without decoding their other members.
         expected: number of records the manifest lists for this shard; fewer means truncation.
-        skip_corrupt: warn and stop reading this shard instead of raising :class:`ShardError`.
+        sha256: the shard's checksum in the manifest.
+        require: member suffixes every record must have (``meta.json``; the consumer's arrays).
     """
-    path = str(path)
+    path = Path(path)
+    if not path.is_file():
+        raise ShardError(f"shard {path} (listed in the manifest) does not exist")
     count, key, parts, dropping = 0, None, {}, False
+    held: tuple[str, dict[str, bytes]] | None = None  # the previous record, yielded once the next one starts
     try:
-        with tarfile.open(path, "r:") as tar:
-            for info in tar:
-                k, suffix = split_member(info.name)
-                if k != key:
-                    if key is not None and not dropping:
-                        yield key, parts
-                    if key is not None:
-                        count += 1
-                    key, parts, dropping = k, {}, False
-                if dropping or not info.isfile():
-                    continue
-                data = tar.extractfile(info).read()
-                if len(data) != info.size:
-                    raise tarfile.ReadError(f"member {info.name} has {len(data)} of {info.size} bytes")
-                if suffix == META and keep is not None and not keep(json.loads(data)):
-                    dropping = True
-                    continue
-                parts[suffix] = data
+        with open(path, "rb") as raw:
+            reader = _HashingReader(raw) if sha256 is not None else None
+            with tarfile.open(fileobj=reader or raw, mode="r:") as tar:
+                for info in tar:
+                    if not info.isfile():
+                        continue
+                    k, suffix = split_member(info.name)
+                    if k != key:
+                        if key is not None:
+                            count += 1
+                            if held is not None:
+                                yield held
+                            held = None if dropping else _record(path, key, parts, require)
+                        key, parts, dropping = k, {}, False
+                    if dropping:
+                        continue
+                    data = tar.extractfile(info).read()
+                    if suffix == META and keep is not None and not _keep(keep, path, k, data):
+                        dropping = True
+                        continue
+                    parts[suffix] = data
             if key is not None:
                 count += 1
-                if not dropping:
-                    yield key, parts
-    except (tarfile.TarError, EOFError, OSError, json.JSONDecodeError) as exc:
-        msg = f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}"
-        if not skip_corrupt:
-            raise ShardError(msg) from exc
-        warnings.warn(msg + " (skipped)", stacklevel=2)
-        return
-    if expected is not None and count != expected:
-        msg = f"truncated shard {path}: {count} records read, the manifest lists {expected}"
-        if not skip_corrupt:
-            raise ShardError(msg)
-        warnings.warn(msg + " (skipped the rest)", stacklevel=2)
+                if held is not None:
+                    yield held
+                held = None if dropping else _record(path, key, parts, require)
+            problem = None if reader is None else checksum_problem(path, reader.hexdigest(), sha256)
+    except (tarfile.TarError, EOFError, OSError, ShardError) as exc:
+        raise _read_error(path, exc, sha256) from exc
+    if problem or (expected is not None and count != expected):
+        raise ShardError(problem or f"truncated shard {path}: {count} records read, the manifest lists {expected}")
+    if held is not None:
+        yield held
+
+
+def _read_error(path: Path, exc: Exception, sha256: str | None) -> ShardError:
+    """A shard that could not be read, and whether it still is the file its manifest lists."""
+    if isinstance(exc, ShardError):
+        return ShardError(f"{exc}{_changed(path, sha256)}")
+    return ShardError(f"corrupted or truncated shard {path}: {type(exc).__name__}: {exc}{_changed(path, sha256)}")
+
+
+def _changed(path: Path, sha256: str | None) -> str:
+    """Whether a shard that failed to read still is the file its manifest lists (a foreign tar, or a damaged one)."""
+    if sha256 is None:
+        return ""
+    if verify_shard(path, sha256) is None:
+        return " (the file matches the manifest's sha256: it was listed like this)"
+    return " (the file also fails the manifest's sha256: it changed after it was written)"
 
 
 def load_manifest(root: str | Path, name: str = "manifest.json") -> dict:
+    """An episode manifest, checked to be one (format, and every shard's path, sha256 and episode count)."""
     path = Path(root) / name
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: expected a manifest written by vjepa-wam-prep")
-    return json.loads(path.read_text())
+    manifest = json.loads(path.read_text())
+    check_shard_entries(manifest, path, EPISODE_FORMAT, "episodes")
+    return manifest
+
+
+def check_shard_entries(manifest: dict, path: Path, fmt: str, count_key: str) -> None:
+    """Raise naming the manifest when it is not of format ``fmt`` or a shard entry lacks path, sha256 or count."""
+    if not isinstance(manifest, dict) or manifest.get("format") != fmt:
+        found = manifest.get("format") if isinstance(manifest, dict) else type(manifest).__name__
+        raise ValueError(f"{path}: format {found!r}, expected {fmt!r}: not a manifest written by vjepa-wam-prep")
+    for i, shard in enumerate(manifest.get("shards") or []):
+        missing = [k for k in ("path", "sha256", count_key) if k not in shard]
+        if missing:
+            raise ValueError(f"{path}: shards[{i}] has no {missing}: rewrite it with vjepa-wam-prep")
 
 
 def iter_episodes(
-    root: str | Path,
-    views: list[str] | None = None,
-    keep: Callable[[dict], bool] | None = None,
-    skip_corrupt: bool = False,
+    root: str | Path, views: list[str] | None = None, keep: Callable[[dict], bool] | None = None
 ) -> Iterator[Episode]:
-    """Every episode of a converted dataset, in manifest order."""
+    """Every episode of a converted dataset, in manifest order (each shard checked against its sha256)."""
     root = Path(root)
     for shard in load_manifest(root)["shards"]:
-        for key, parts in iter_records(root / shard["path"], keep, shard["episodes"], skip_corrupt):
-            try:
-                yield decode_episode(key, parts, views)
-            except (KeyError, ValueError) as exc:
-                raise ShardError(f"shard {root / shard['path']}: episode {key}: {exc}") from exc
+        path = root / shard["path"]
+        for key, parts in iter_records(path, keep, shard["episodes"], shard["sha256"], EPISODE_MEMBERS):
+            yield decode_episode(key, parts, views, shard=path)

@@ -7,18 +7,21 @@ pickles (protocol 4) on the worker's stdin/stdout; inside the worker, file descr
 stderr first so prints from simulator libraries cannot corrupt the stream.
 
 Parent -> worker: ``{"cmd": "episode", "target", "env_kwargs", "episode", "record_video", "video_fps"}``,
-``{"cmd": "actions", "actions": (K, A)}``, ``{"cmd": "close"}``.
+``{"cmd": "actions", "actions": (K, A)}``, ``{"cmd": "spec", "target", "env_kwargs"}`` (answered with
+``{"type": "spec", "spec": EnvSpec fields}``), ``{"cmd": "close"}``.
 Worker -> parent: ``{"type": "request", "frames", "state", "instruction"}``, then finally
 ``{"type": "result", "success", "steps", "reason", "instruction", "seconds", "video"}`` or
-``{"type": "error", "error"}`` (the simulator or the episode loop raised, e.g. on a malformed action chunk;
-the worker drops its env and stays usable).
+``{"type": "error", "stage", "error"}`` (``stage`` ``env``: the simulator could not be built; ``episode``: the
+simulator or the episode loop raised, e.g. on a malformed action chunk; the worker drops its env and stays usable).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pickle
+import selectors
 import signal
 import struct
 import subprocess
@@ -142,6 +145,11 @@ class _Worker:
         episode = EpisodeSpec.from_dict(message["episode"])
         try:
             env = self._env_for(message["target"], {**message["env_kwargs"], **episode.env_kwargs})
+        except Exception:  # noqa: BLE001 - the simulator could not be built: an infrastructure failure
+            self.drop_env()
+            self.send({"type": "error", "stage": "env", "error": traceback.format_exc(limit=8)})
+            return
+        try:
             stride = max(1, round(env.spec.fps / message.get("video_fps", env.spec.fps)))
             outcome = run_episode(env, episode, self.act, record_video=bool(message.get("record_video")),
                                   video_stride=stride)
@@ -149,11 +157,21 @@ class _Worker:
             raise
         except Exception:  # noqa: BLE001 - any simulator error fails this episode, not the worker
             self.drop_env()
-            self.send({"type": "error", "error": traceback.format_exc(limit=8)})
+            self.send({"type": "error", "stage": "episode", "error": traceback.format_exc(limit=8)})
             return
         self.send({"type": "result", "success": outcome.success, "steps": outcome.steps, "reason": outcome.reason,
                    "instruction": outcome.instruction, "seconds": time.monotonic() - start,
                    "video": outcome.video_THWC})
+
+    def send_spec(self, message: Mapping[str, Any]) -> None:
+        """Builds the simulator (kept for the episodes that follow) and sends its :class:`EnvSpec`."""
+        try:
+            env = self._env_for(message["target"], message["env_kwargs"])
+        except Exception:  # noqa: BLE001 - reported to the parent, like an episode's simulator
+            self.drop_env()
+            self.send({"type": "error", "stage": "env", "error": traceback.format_exc(limit=8)})
+            return
+        self.send({"type": "spec", "spec": dataclasses.asdict(env.spec)})
 
     def serve(self) -> None:
         try:
@@ -161,6 +179,9 @@ class _Worker:
                 message = read_message(self.commands)
                 if message["cmd"] == "close":
                     break
+                if message["cmd"] == "spec":
+                    self.send_spec(message)
+                    continue
                 if message["cmd"] != "episode":
                     raise RuntimeError(f"worker got unexpected command {message['cmd']!r}")
                 self.run_one(message)
@@ -326,3 +347,32 @@ class WorkerProcess:
 
 if __name__ == "__main__":
     main()
+
+
+def query_env_spec(target: str, env_kwargs: Mapping[str, Any], python: str | None, log_path: Path,
+                   timeout_s: float = 600.0) -> dict[str, Any]:
+    """The fields of the ``EnvSpec`` of ``target(**env_kwargs)``, built in a worker of ``python`` that then exits.
+
+    Raises RuntimeError naming the target when the simulator cannot be built, the worker dies or does not answer.
+    """
+    worker = WorkerProcess(python, log_path)
+    worker.start()
+    message = None
+    try:
+        worker.send({"cmd": "spec", "target": target, "env_kwargs": dict(env_kwargs)})
+        deadline = time.monotonic() + timeout_s
+        with selectors.DefaultSelector() as selector:
+            selector.register(worker.fileno(), selectors.EVENT_READ)
+            while message is None and time.monotonic() < deadline:
+                if selector.select(timeout=max(deadline - time.monotonic(), 0.0)):
+                    message = worker.poll_message()
+    except WorkerDied as err:
+        raise RuntimeError(f"{target}: the worker asked for the simulator's spec died: {err}") from err
+    finally:
+        worker.close()
+    if message is None:
+        raise RuntimeError(f"{target}: no simulator spec within {timeout_s:.0f}s (worker log: {log_path})")
+    if message.get("type") != "spec":
+        error = str(message.get("error", message)).strip().splitlines()[-1]
+        raise RuntimeError(f"{target}: the simulator could not be built: {error}")
+    return message["spec"]
