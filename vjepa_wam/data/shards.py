@@ -23,6 +23,7 @@ Shape letters as in ``vjepa_wam/constants.py``.
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import re
