@@ -251,8 +251,20 @@ def _make_cli_class():
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console entry point (``vjepa-wam``)."""
-    run_cli(argv)
+    """Console entry point (``vjepa-wam``).
+
+    A bad input (a config value, a path, a dataset that does not match the model) is refused with a
+    ``ValueError`` or ``FileNotFoundError`` whose message names the field and the fix: the console prints that
+    one line and exits 2.  ``VJEPA_WAM_TRACEBACK=1`` shows the whole traceback instead.
+    """
+    if os.environ.get("VJEPA_WAM_TRACEBACK") == "1":
+        run_cli(argv)
+        return
+    try:
+        run_cli(argv)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"vjepa-wam: error: {err}\n(VJEPA_WAM_TRACEBACK=1 shows the traceback)", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def run_cli(argv: list[str] | None = None):
