@@ -48,8 +48,8 @@ class LatencyConfig:
     expert: dict = field(default_factory=dict)
 
 
-# Paper Table 4 setting: three 256 px views (head + two wrists), V-JEPA 2.1 ViT-L (16x16 grid), predictor
-# 24 x 1024 and expert 24 x 512 (reference sizes), chunk 32, bimanual 14-d actions and state.
+# Paper Table 6 setting (deployment profile): three 256 px views (head + two wrists), V-JEPA 2.1 ViT-L (16x16
+# grid), predictor 24 x 1024 and expert 24 x 512 (reference sizes), chunk 32, bimanual 14-d actions and state.
 REFERENCE = LatencyConfig("reference_3view_256px", "vjepa2_1_vitl16", 256)
 # CPU-sized: the same token layout (three views, 1 + 4 tubelets) on the tiny V-JEPA 2.1 (64 px, 8x8 grid).
 CPU = LatencyConfig(

@@ -1,4 +1,4 @@
-"""Matched sweeps of paper Sec. 4.3 (``make encoder-sweep``) and Table 7 (``make ablations``).
+"""Matched sweeps of paper Sec. 5.3 (``make encoder-sweep``) and Table 9 (``make ablations``).
 
 Same data, recipe, budget and seed for every row; only the swept value changes (the encoder registry name, or
 an ablation config fragment).  Each run is its own set of processes (``vjepa-wam-prep latents``, ``vjepa-wam fit``,
@@ -143,7 +143,7 @@ def sweep_encoders(args: argparse.Namespace) -> list[dict]:
             row.update(paper_run(run_dir, [str(REPO / f"configs/encoders/{name}.yaml")], name))
         rows.append(row)
         write_rows(csv_path, rows, columns)
-        write_markdown(out / "encoder_sweep.md", rows, columns, "Visual-foundation comparison (paper Table Q2 layout)")
+        write_markdown(out / "encoder_sweep.md", rows, columns, "Visual-foundation comparison (paper Table 4 layout)")
     return rows
 
 
@@ -163,7 +163,7 @@ def sweep_ablations(args: argparse.Namespace) -> list[dict]:
             row.update(paper_run(out / "ablations" / key, [fragment], "vjepa2_1_vitl16"))
         rows.append(row)
         write_rows(csv_path, rows, ABLATION_COLUMNS)
-        title = "Future-prediction controls (paper Table 7 layout)"
+        title = "Future-prediction controls (paper Table 9 layout)"
         write_markdown(out / "ablations.md", rows, ABLATION_COLUMNS, title)
     return rows
 

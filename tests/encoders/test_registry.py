@@ -1,4 +1,4 @@
-"""Registry: names, lookup errors, ``describe_encoders`` counts against paper Table Q2, build options."""
+"""Registry: names, lookup errors, ``describe_encoders`` counts against paper Table 4, build options."""
 
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ REAL = (
     "internvideo2_1b",
     "internvideo3_vit",
 )
-# Paper Table Q2 (frozen visual encoder only); WAN and InternVideo3: the count of what is run.
+# Paper Table 4 (frozen visual encoder only); WAN and InternVideo3: the count of what is run.
 TABLE_Q2 = {
     "vjepa2_1_vitl16": 304e6,
     "vjepa2_1_vitg16": 1.01e9,

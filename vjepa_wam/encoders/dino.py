@@ -1,4 +1,4 @@
-"""DINOv2 ViT-L/14 and DINOv3 ViT-L/16 frozen image encoders (discriminative foundations of Table Q2).
+"""DINOv2 ViT-L/14 and DINOv3 ViT-L/16 frozen image encoders (discriminative foundations of Table 4).
 
 Image encoders see one frame per tubelet, the later of each pair (``frames_per_tubelet=(1,)``), with
 ImageNet normalization; CLS and register tokens are dropped.  Alignment (paper appendix "Input

@@ -1,6 +1,6 @@
 """InternVideo3 and InternVideo2 vision towers as frozen encoders (video-understanding foundations).
 
-InternVideo3 (Table Q2, 1152-d, ~416M): the Qwen3-VL-style tower of OpenGVLab/InternVideo
+InternVideo3 (Table 4, 1152-d, ~416M): the Qwen3-VL-style tower of OpenGVLab/InternVideo
 ``InternVideo3/InternVideo3_sft/xtuner/v1/model/compose/internvideo3/modeling_vision.py``, written here
 with its parameter names: ``patch_embed.proj`` (Conv3d over 2 frames x 16 x 16), ``pos_embed`` (an
 ``nn.Embedding`` over a 48x48 grid, bilinearly resampled to the input grid), ``blocks.i.{norm1, attn.qkv,

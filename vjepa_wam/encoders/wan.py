@@ -1,4 +1,4 @@
-"""WAN2.2 VAE as a frozen encoder (the reconstructive foundation of Table Q2).
+"""WAN2.2 VAE as a frozen encoder (the reconstructive foundation of Table 4).
 
 What is run: the diffusers ``AutoencoderKLWan`` encoder and ``quant_conv`` (about 150M parameters for
 the Wan2.2 TI2V-5B VAE, the paper's count); the decoder of the released file is loaded strictly, then

@@ -2,7 +2,7 @@
 
 DiT blocks of width M_a with adaptive RMSNorm on the flow time (scale, shift, gate from a
 zero-initialized Linear), SwiGLU MLP, learned chunk-position embeddings.  At layer j the action
-queries attend jointly to [context K_j (RoPE); action K] and [context V_j; action V] (paper Eq. 8),
+queries attend jointly to [context K_j (RoPE); action K] and [context V_j; action V] (paper Eq. 6),
 where (K_j, V_j) is the predictor's context interface of the same layer; predictor tokens never attend
 to action tokens.  A separate condition cross-attention (RMSNorm, zero-init output) reads
 [text tokens; state token].
@@ -27,7 +27,7 @@ from vjepa_wam.nn.attention import merge_heads, split_heads
 
 @dataclass
 class ActionExpertConfig:
-    """Action expert hyper-parameters (paper Table 5; docs/reference.md "Action expert").
+    """Action expert hyper-parameters (paper Table 7; docs/reference.md "Action expert").
 
     Args:
         depth: DiT blocks; must equal the predictor depth (layer j reads predictor layer j).
@@ -102,7 +102,7 @@ class ExpertBlock(nn.Module):
         shift_a, scale_a, gate_a, shift_m, scale_m, gate_m = modulation_B16M.chunk(6, dim=-1)
         h = rms_norm(x_BKM) * (1 + scale_a) + shift_a
         q, k, v = (split_heads(t, self.heads) for t in self.qkv(h).chunk(3, dim=-1))
-        k, v = joint.with_actions(k, v)  # Eq. 8: [R3D(K_c); K_a], [V_c; V_a]
+        k, v = joint.with_actions(k, v)  # Eq. 6: [R3D(K_c); K_a], [V_c; V_a]
         x_BKM = x_BKM + gate_a * self.proj(merge_heads(F.scaled_dot_product_attention(q, k, v)))
         x_BKM = x_BKM + self.cross(self.cond_norm(x_BKM), cond_kv, cond_mask_BL)
         h = rms_norm(x_BKM) * (1 + scale_m) + shift_m

@@ -99,7 +99,7 @@ class TimeConditioning:
 
 
 class JointKV:
-    """One expert layer's joint-attention K/V (paper Eq. 8): the predictor's context interface (with RoPE) in
+    """One expert layer's joint-attention K/V (paper Eq. 6): the predictor's context interface (with RoPE) in
     front of the action chunk's own K/V.
 
     With ``chunk`` given, (B, h, Nc + K, d) buffers hold the interface once and each call writes the action K/V

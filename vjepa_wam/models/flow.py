@@ -1,4 +1,4 @@
-"""Conditional flow matching for action chunks (paper Eq. 7 and 10, docs/reference.md "Flow matching").
+"""Conditional flow matching for action chunks (paper Eq. 5 and 8, docs/reference.md "Flow matching").
 
     a_tau = (1 - tau) * noise + tau * action        (tau = 0 is noise, tau = 1 the clean chunk)
     target velocity = action - noise

@@ -1,4 +1,4 @@
-"""The inference core: one decision of a trained policy, optimized from outside the model (paper Sec. 4.5,
+"""The inference core: one decision of a trained policy, optimized from outside the model (paper Sec. 5.5,
 appendix "Action-Prediction Inference Profiling Protocol").
 
 One decision = frozen-encoder context pass + one predictor pass + ``steps`` Euler steps of the action expert.

@@ -8,7 +8,7 @@ condition sequence [text tokens; state token], and a GELU MLP.  The output is LN
 
 The layer-wise context interface (paper Sec. 3.2) is, at every layer j, the self-attention keys (with
 RoPE) and values at the context positions, computed from the normalized block input and not
-detached.  With ``future_queries=False`` (paper Table 7, context-only) the sequence is the context alone
+detached.  With ``future_queries=False`` (paper Table 9, context-only) the sequence is the context alone
 and no future latents are predicted.
 
 Shape letters as in ``vjepa_wam/constants.py``; Nc / Nf: context / future tokens.
@@ -64,7 +64,7 @@ class TokenGeometry:
 
 @dataclass
 class PredictorConfig:
-    """Future predictor hyper-parameters (paper Table 5; docs/reference.md "Predictor").
+    """Future predictor hyper-parameters (paper Table 7; docs/reference.md "Predictor").
 
     Args:
         depth: transformer blocks; must equal the action expert's depth.
@@ -73,7 +73,7 @@ class PredictorConfig:
         head_dim: channels per head.
         mlp_ratio: GELU MLP expansion.
         cond_heads: condition cross-attention heads (head dim ``head_dim``).
-        future_queries: False gives the context-only control of paper Table 7.
+        future_queries: False gives the context-only control of paper Table 9.
         canonical_grid: rows/columns are rescaled to this grid for RoPE.
         qkv_bias: biases on the attention projections.
         grad_checkpointing: recompute each block in the backward pass (activation checkpointing).

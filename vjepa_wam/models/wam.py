@@ -1,7 +1,7 @@
 """WorldActionModel: the future predictor and the action expert composed (paper Sec. 3.3).
 
-``loss(batch)`` returns L_action (masked flow-matching MSE, Eq. 10), L_future (L1 to the layer-normed
-targets, Eq. 9) and the total L_action + lambda_future * L_future (Eq. 11).  ``predict_actions`` is
+``loss(batch)`` returns L_action (masked flow-matching MSE, Eq. 8), L_future (L1 to the layer-normed
+targets, Eq. 7) and the total L_action + lambda_future * L_future (Eq. 9).  ``predict_actions`` is
 imagine-then-act: one predictor pass builds the context interface, which is cached while 10 Euler steps
 evaluate only the expert.
 
@@ -31,7 +31,7 @@ class WAMLosses(NamedTuple):
 
 
 def future_l1(pred_BND: torch.Tensor, target_BND: torch.Tensor) -> torch.Tensor:
-    """Paper Eq. 9: mean L1 between predicted and (layer-normed) target future latents."""
+    """Paper Eq. 7: mean L1 between predicted and (layer-normed) target future latents."""
     return (pred_BND.float() - target_BND.float()).abs().mean()
 
 

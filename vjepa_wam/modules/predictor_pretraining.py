@@ -1,7 +1,7 @@
-"""Stage 1: predictor-only pretraining on action-free video (paper Sec. 4.4, appendix "Predictor-only pretraining").
+"""Stage 1: predictor-only pretraining on action-free video (paper Sec. 5.4, appendix "Predictor-only pretraining").
 
 The future predictor alone regresses the layer-normed future latents of the frozen encoder with the L1 loss of
-paper Eq. 9, conditioned on the instruction and the observed state; no action expert, no action labels.
+paper Eq. 7, conditioned on the instruction and the observed state; no action expert, no action labels.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Stage 2: joint world-action training (paper Sec. 3.3): L_action + lambda_future * L_future.
 
-Controls of paper Table 7 are config switches: ``predictor.future_queries: false`` (context-only) and
+Controls of paper Table 9 are config switches: ``predictor.future_queries: false`` (context-only) and
 ``lambda_future: 0`` (no future loss).  ``init_predictor_from`` (or ``--ckpt_path`` with a predictor-pretraining
 checkpoint, see ``vjepa_wam/cli.py``) transfers a pretrained predictor with a fresh action expert.
 

@@ -20,7 +20,8 @@ from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry,
 
 CKPT_KEY = "vjepa_wam"  # the checkpoint entry the training stages write (``vjepa_wam.modules.base``)
 FORMAT = "vjepa_wam.policy/1"
-PAST_OFFSET = 4  # control steps between the context tubelet's two frames (paper Sec. 4: frames t-4 and t)
+# Control steps between the context tubelet's two frames (docs/reference.md "Token geometry": frames t-4 and t).
+PAST_OFFSET = 4
 
 
 def _plain(cfg: Any) -> dict[str, Any]:

@@ -24,7 +24,8 @@ from typing import Any
 from vjepa_wam.sim.base import EpisodeSpec
 from vjepa_wam.sim.libero import LIBERO_SUITES, LiberoEnv, _package_dir
 
-# manifest category name -> short name used in tables and TensorBoard tags (paper Table Q1 column order)
+# manifest category name -> short name used in tables and TensorBoard tags (column order of the paper's
+# LIBERO-Plus table)
 CATEGORIES = {
     "Camera Viewpoints": "camera",
     "Robot Initial States": "robot_init",
