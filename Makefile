@@ -1,4 +1,4 @@
-# vjepa_wam — fresh-machine commands: `make demo`, `make test`.
+# vjepa_wam — fresh-machine commands: `make demo`, `make test` (`make test-fast`: the unit tier).
 PYTHON ?= python3
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render control-sweep clean
+.PHONY: venv test test-fast lint demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render bench-serve serve-demo control-sweep clean
 
 venv: $(STAMP)
 
@@ -22,11 +22,15 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q --no-deps opencv-python-headless==5.1.0.95
 	touch $(STAMP)
 
-test: $(STAMP)
+# The whole suite after the linter (CI: .ci/run); test-fast is the unit tier (no integration tests).
+test: lint
 	$(PY) -m pytest
 
-test-all: $(STAMP)
-	$(PY) -m pytest -m ''
+test-fast: $(STAMP)
+	$(PY) -m pytest -m "not integration"
+
+lint: $(STAMP)
+	$(PY) -m ruff check .
 
 demo: $(STAMP)
 	$(PY) -m vjepa_wam.demo
@@ -67,9 +71,19 @@ bench-rollout: $(STAMP)
 bench-render: $(STAMP)
 	$(PY) benchmarks/render.py
 
-CKPT ?=
+# The make demo checkpoint served (vjepa-wam serve, openpi's websocket protocol) and measured against in-process.
+DEMO_CKPT ?= results/demo/runs/demo/version_0/checkpoints/last.ckpt
+HOST      ?= 127.0.0.1
+PORT      ?= 8000
+bench-serve: $(STAMP)
+	$(PY) benchmarks/serve.py --ckpt_path $(DEMO_CKPT)
+
+serve-demo: $(STAMP)
+	$(VENV)/bin/vjepa-wam serve --config configs/demo.yaml --ckpt_path $(DEMO_CKPT) --host $(HOST) --port $(PORT)
+
+# Execution modes x inference delays on the demo checkpoint (docs/control.md); resumable.
 control-sweep: $(STAMP)
-	$(PY) -m benchmarks.control $(if $(strip $(CKPT)),--ckpt $(CKPT))
+	$(PY) -m benchmarks.control --ckpt $(DEMO_CKPT)
 
 clean:
 	rm -rf runs results .pytest_cache

@@ -101,7 +101,7 @@ class CellPolicy:
         return chunks
 
 
-def run_sweep(module, protocol: dict, todo: Sequence[tuple[int, str, int]], out: Path, timing: dict) -> None:
+def run_sweep(ckpt: Path, protocol: dict, todo: Sequence[tuple[int, str, int]], out: Path, timing: dict) -> None:
     """Every cell's episodes in one evaluation (the simulator workers are built once); adds its wall time and
     each cell's policy calls and their seconds to ``timing``."""
     from vjepa_wam.policy import WAMPolicy
@@ -113,7 +113,8 @@ def run_sweep(module, protocol: dict, todo: Sequence[tuple[int, str, int]], out:
                 for s, m, d in todo}
     episodes = [dataclasses.replace(e, episode_id=f"{cell_name(m, d, s)}/{e.episode_id}")
                 for s, m, d in todo for e in base]
-    policy = CellPolicy(WAMPolicy(module, "cpu", noise_seed=0), {cell_name(m, d, s): s for s, m, d in todo})
+    seeds = {cell_name(m, d, s): s for s, m, d in todo}
+    policy = CellPolicy(WAMPolicy.from_checkpoint(ckpt, "cpu", noise_seed=0), seeds)
     start = time.monotonic()
     try:
         run_evaluation(protocol["suite"], protocol.get("env_kwargs"), episodes, policy,
@@ -208,11 +209,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     import torch
 
-    from vjepa_wam.modules import WorldActionTraining
-
     torch.set_num_threads(1)  # the simulator workers use the other core
-    module = WorldActionTraining.load_from_checkpoint(str(ckpt), map_location="cpu").eval()
-    run_sweep(module, protocol, todo, args.out, timing)
+    run_sweep(ckpt, protocol, todo, args.out, timing)
     return report(args, ckpt, protocol, timing)
 
 

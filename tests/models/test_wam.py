@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from tests.models.tiny import ACTION_DIM, CHUNK, randomize_zero_inits, tiny_batch, tiny_wam
@@ -19,7 +20,7 @@ def test_action_tokens_never_change_predictor_outputs_or_interface():
     batch = tiny_batch(model)
     out_a = _interface(model, batch)
     # the expert reads the interface; running it with different action inputs must not touch the predictor
-    cond = model.expert.condition_tokens(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK], batch[K.STATE])
+    cond = model.expert.condition_kv(model.expert.prompt_kv(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK]), batch[K.STATE])
     tau = torch.full((3,), 0.3)
     v1 = model.expert(torch.randn(3, CHUNK, ACTION_DIM), tau, out_a.interface, cond)
     v2 = model.expert(torch.randn(3, CHUNK, ACTION_DIM) * 5, tau, out_a.interface, cond)
@@ -127,6 +128,7 @@ def test_rope_coordinates_are_local_per_view_and_views_use_embeddings():
     assert not torch.allclose(x[:, :n_hw], x[:, n_hw : 2 * n_hw])  # view embeddings tell them apart
 
 
+@pytest.mark.integration
 def test_overfitting_one_tiny_batch_lowers_both_losses_10x():
     torch.manual_seed(0)
     model = tiny_wam()

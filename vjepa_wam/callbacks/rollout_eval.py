@@ -4,9 +4,11 @@ At the configured cadence (every N epochs and/or steps, never in the sanity chec
 ``validate``/``test``, rank 0 asks the LightningModule for ``pl_module.rollout_policy(noise_seed=...)`` (a
 :class:`vjepa_wam.sim.Policy`), runs :func:`vjepa_wam.sim.run_evaluation` on the suite's episodes, and logs
 ``rollout/success`` (pooled), ``rollout/<suite>/success``, ``rollout/<suite>/<task>/success`` and
-``rollout/category/<category>/success`` through torchmetrics, a few rollout videos as animated images
+``rollout/category/<category>/success`` through torchmetrics (policy outcomes only) and ``rollout/lost`` (episodes
+the simulator lost on every attempt, see ``vjepa_wam.sim.evaluate``), a few rollout videos as animated images
 (``rollout/video/<episode>``), and writes ``episodes.jsonl`` + ``results.json`` (+ videos, worker logs)
-under ``<trainer.log_dir>/rollouts/<global step>/``.  Other ranks wait at a barrier.
+under ``<trainer.log_dir>/rollouts/<global step>/``.  Other ranks wait at a barrier.  The renders are compared
+with the frame size of the training data (the datamodule's manifest), with a warning when they differ.
 
 Videos go to TensorBoard as GIF image summaries, which is what ``SummaryWriter.add_video`` writes, without
 its moviepy 1.x dependency (moviepy 2 removed the ``moviepy.editor`` module it imports).
@@ -27,6 +29,8 @@ from lightning.pytorch.trainer.states import TrainerFn
 
 from vjepa_wam.control import ControlConfig
 from vjepa_wam.sim import EvalSummary, list_episodes, run_evaluation
+from vjepa_wam.sim.evaluate import train_frame_sizes
+from vjepa_wam.sim.results import is_lost
 
 VIDEO_FPS = 10
 
@@ -41,6 +45,8 @@ def success_metrics(summary: EvalSummary) -> dict[str, torch.Tensor]:
 
     groups: dict[str, list[float]] = {"rollout/success": []}
     for record in summary.records:
+        if is_lost(record):
+            continue  # no policy outcome: counted by rollout/lost
         value = float(record["success"])
         groups["rollout/success"].append(value)
         groups.setdefault(_tag(f"rollout/{record['suite']}/success"), []).append(value)
@@ -52,6 +58,7 @@ def success_metrics(summary: EvalSummary) -> dict[str, torch.Tensor]:
         metric = MeanMetric(sync_on_compute=False)  # only rank 0 has rollouts: never all-reduce
         metric.update(torch.tensor(values, dtype=torch.float32))
         metrics[tag] = metric.compute()
+    metrics["rollout/lost"] = torch.tensor(float(summary.lost))
     return metrics
 
 
@@ -80,7 +87,9 @@ class RolloutEvaluation(L.Callback):
         every_n_steps: evaluate every N optimizer steps (None: never during fit by steps).
         num_workers: simulator subprocesses.
         video_episodes: episodes whose rollout videos are logged.
-        timeout_s: seconds a worker may take to answer one message before its episode fails.
+        timeout_s: seconds a worker may take to answer one message before its episode is lost (and retried).
+        retries: runs again of an episode lost to the simulator (worker crash, timeout) before it is recorded as
+            lost; lost episodes never count as policy failures.
         python: interpreter for the workers (None: the trainer's).
         suite_kwargs: options of the suite's episode listing (e.g. LIBERO-Plus ``categories``, demo ``first_seed``).
         control: how chunks are executed (``vjepa_wam.control.ControlConfig``: ``mode`` sync | sync_te | async |
@@ -88,6 +97,9 @@ class RolloutEvaluation(L.Callback):
             None: ``sync``, the newest chunk only.
         noise_seed: seed of the policy's per-episode flow noise (``vjepa_wam.policy.EpisodeNoise``): the same
             checkpoint gives the same rollouts; another seed re-rolls them.  None: torch's global generator.
+        policy_url: evaluate the policy served at ``ws://HOST:PORT`` (``vjepa-wam serve``) instead of the module's;
+            the noise travels with each request, so the rollouts equal the in-process ones.
+        policy_api_key: the served policy's API key (default: ``$VJEPA_WAM_API_KEY``).
     """
 
     def __init__(
@@ -105,6 +117,9 @@ class RolloutEvaluation(L.Callback):
         suite_kwargs: dict[str, Any] | None = None,
         control: ControlConfig | None = None,
         noise_seed: int | None = 0,
+        policy_url: str | None = None,
+        policy_api_key: str | None = None,
+        retries: int = 1,
     ) -> None:
         for name, value in (("every_n_epochs", every_n_epochs), ("every_n_steps", every_n_steps)):
             if value is not None and value < 1:
@@ -114,7 +129,12 @@ class RolloutEvaluation(L.Callback):
         self.every_n_epochs, self.every_n_steps = every_n_epochs, every_n_steps
         self.num_workers, self.video_episodes, self.timeout_s = num_workers, video_episodes, timeout_s
         self.python, self.suite_kwargs = python, dict(suite_kwargs or {})
-        self.control, self.noise_seed = control or ControlConfig(), noise_seed
+        if retries < 0:
+            raise ValueError(f"RolloutEvaluation.retries must be >= 0, got {retries}")
+        self.control, self.noise_seed, self.retries = control or ControlConfig(), noise_seed, retries
+        if policy_url is not None and not policy_url.startswith(("ws://", "wss://")):
+            raise ValueError(f"RolloutEvaluation.policy_url={policy_url!r} must start with ws:// or wss://")
+        self.policy_url, self.policy_api_key = policy_url, policy_api_key
         self.last_summary: EvalSummary | None = None
         self._last_step = -1
 
@@ -157,30 +177,41 @@ class RolloutEvaluation(L.Callback):
     def _run(self, trainer: L.Trainer, pl_module: L.LightningModule) -> EvalSummary:
         out_dir = self.output_dir(trainer)
         episodes = list_episodes(self.suite, self.tasks, self.episodes_per_task, **self.suite_kwargs)
+        manifest = getattr(getattr(trainer, "datamodule", None), "manifest", None)
         was_training = pl_module.training
         pl_module.eval()
+        served = None
+        if self.policy_url is not None:
+            from vjepa_wam.serve.client import RemotePolicy
+
+            served = RemotePolicy(self.policy_url, self.policy_api_key, self.noise_seed)
         try:
             with torch.no_grad():
                 summary = run_evaluation(
                     self.suite,
                     self.env_kwargs,
                     episodes,
-                    pl_module.rollout_policy(noise_seed=self.noise_seed),
+                    served or pl_module.rollout_policy(noise_seed=self.noise_seed),
                     num_workers=self.num_workers,
                     out_jsonl=out_dir / "episodes.jsonl",
                     timeout_s=self.timeout_s,
                     python=self.python,
                     video_episodes=self.video_episodes,
+                    retries=self.retries,
+                    train_frames=train_frame_sizes(manifest) if manifest else None,
                     control=self.control,
                 )
         finally:
             pl_module.train(was_training)
+            if served is not None:
+                served.close()
         results = {
             "suite": self.suite,
             "global_step": trainer.global_step,
             "epoch": trainer.current_epoch,
             "seconds": summary.seconds,
             "success_rate": summary.success_rate,
+            "lost": summary.lost,
             "control": self.control.to_dict(),
             "tables": summary.tables,
         }

@@ -30,6 +30,7 @@ import numpy as np
 
 Mode = Literal["sync", "sync_te", "async", "async_te", "rtc"]
 MODES: tuple[str, ...] = get_args(Mode)
+PREFIX_KEY = "rtc_prefix"  # the observation key of an ActionPrefix sent to a policy server (rtc mode)
 
 
 @dataclass(frozen=True)

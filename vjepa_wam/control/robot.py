@@ -24,10 +24,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vjepa_wam.control.config import ControlConfig
+from vjepa_wam.control.config import PREFIX_KEY, ControlConfig
 from vjepa_wam.control.executor import ChunkExecutor, action_jerk
-
-PREFIX_KEY = "rtc_prefix"
 
 
 class ChunkPolicy(Protocol):

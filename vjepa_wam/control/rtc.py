@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from vjepa_wam.control.config import ActionPrefix
+from vjepa_wam.models.flow import flow_time
 
 VelocityFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -97,8 +98,7 @@ def rtc_sample(
     hold = frozen_BK[..., None]
     weights = weights_BK[..., None].to(noise_BKA.dtype)
     for i in range(steps):
-        tau = i * dt
-        tau_B = torch.full((x.shape[0],), tau, device=x.device, dtype=torch.float32)
+        tau, tau_B = i * dt, flow_time(i, steps, x.shape[0], x.device)
         with torch.enable_grad():
             x_in = x.detach().requires_grad_(True)
             velocity = velocity_fn(x_in, tau_B)

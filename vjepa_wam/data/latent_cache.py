@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from vjepa_wam.data.shards import npy_bytes, npy_load
+from vjepa_wam.data.shards import check_shard_entries, npy_bytes, npy_load
 from vjepa_wam.io import atomic_path, write_json_atomic
 
 LATENT_FORMAT = "vjepa_wam.latents/1"
@@ -45,6 +45,11 @@ CONTEXT, TARGET, STATE_MEMBER, ACTIONS_MEMBER, MASK_MEMBER = (
     "mask.npy",
 )
 FP8_MAX = 448.0  # largest finite float8 e4m3fn
+
+
+def latent_members(chunk: int) -> tuple[str, ...]:
+    """The members every latent record has (the action chunk and its mask when the cache stores chunks)."""
+    return ("meta.json", CONTEXT, TARGET, STATE_MEMBER) + ((ACTIONS_MEMBER, MASK_MEMBER) if chunk else ())
 
 
 def latent_dir_name(encoder: str, contract_key: str, precision: str) -> str:
@@ -119,17 +124,22 @@ def load_latent_manifest(directory: str | Path) -> dict:
         raise FileNotFoundError(
             f"{path} not found: build the cache with `vjepa-wam-prep latents --root <root> --encoder ...`"
         )
-    return json.loads(path.read_text())
+    manifest = json.loads(path.read_text())
+    check_shard_entries(manifest, path, LATENT_FORMAT, "samples")
+    return manifest
 
 
 def check_encoder_identity(manifest: dict, directory: str | Path, expected: dict) -> None:
-    """Raise naming both identities when the cache was built by another encoder (name, weights or contract)."""
+    """Raise naming both identities when the cache was built by another encoder: its name, its preprocessing contract
+    or the content (sha256) of its weights; the weights' path is shown but not compared (a moved file is the same)."""
     found = manifest["encoder"]
-    keys = ("name", "weights", "key")
-    if any(found.get(k) != expected.get(k) for k in keys):
+    compared, shown = ("name", "weights_sha256", "key"), ("name", "weights", "weights_sha256", "key")
+    if any(found.get(k) != expected.get(k) for k in compared):
         raise ValueError(
-            f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in keys}) }, but the model uses "
-            f"{ ({k: expected.get(k) for k in keys}) }: rebuild it with `vjepa-wam-prep latents` or change `encoder`"
+            f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in shown}) }, but the model uses "
+            f"{ ({k: expected.get(k) for k in shown}) }: rebuild it with `vjepa-wam-prep latents --encoder "
+            f"{expected.get('name')} --weights ...`, or set model.init_args.encoder / encoder_weights to the cached "
+            "ones"
         )
 
 
@@ -153,7 +163,8 @@ class TextTokenCache:
         index_path = self.directory / "index.json"
         if not index_path.is_file():
             raise FileNotFoundError(
-                f"{index_path} not found: embed the prompts once with `vjepa-wam-prep text --root <root> --text-encoder NAME`"
+                f"{index_path} not found: embed the prompts once with "
+                "`vjepa-wam-prep text --root <root> --text-encoder NAME`"
             )
         self.index = json.loads(index_path.read_text())
         self.prompts: dict[str, list[int]] = self.index["prompts"]

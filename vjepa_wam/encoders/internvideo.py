@@ -1,6 +1,6 @@
 """InternVideo3 and InternVideo2 vision towers as frozen encoders (video-understanding foundations).
 
-InternVideo3 (Table Q2, 1152-d, ~416M): the Qwen3-VL-style tower of OpenGVLab/InternVideo
+InternVideo3 (Table 4, 1152-d, ~416M): the Qwen3-VL-style tower of OpenGVLab/InternVideo
 ``InternVideo3/InternVideo3_sft/xtuner/v1/model/compose/internvideo3/modeling_vision.py``, written here
 with its parameter names: ``patch_embed.proj`` (Conv3d over 2 frames x 16 x 16), ``pos_embed`` (an
 ``nn.Embedding`` over a 48x48 grid, bilinearly resampled to the input grid), ``blocks.i.{norm1, attn.qkv,
@@ -16,8 +16,8 @@ InternVideo2 (``internvideo2_1b``): the single-modality ``InternVideo2`` ViT-1B/
 ``InternVideo2/single_modality/models/internvideo2.py`` (tubelet 1, CLS token, learned joint 3D
 ``pos_embed`` for 8 frames of a 16x16 grid, RMSNorm, q/k RMSNorm, layer scale, no qkv bias, tanh-GELU
 MLP), run on the later frame of each tubelet at 196 px (14x14 grid): the spatial position grid is
-resampled, the first P temporal positions used.  Output: hidden states of the last block, CLS dropped.  The attention-pool /
-classifier head (``clip_projector``, ``fc_norm``, ``head``) is not run.  ImageNet normalization.
+resampled, the first P temporal positions used.  Output: hidden states of the last block, CLS dropped.  The
+attention-pool / classifier head (``clip_projector``, ``fc_norm``, ``head``) is not run.  ImageNet normalization.
 """
 
 from __future__ import annotations

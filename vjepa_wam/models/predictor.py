@@ -1,4 +1,4 @@
-"""Instruction-conditioned future-latent predictor (paper Sec. 3.1, REFERENCE "Predictor").
+"""Instruction-conditioned future-latent predictor (paper Sec. 3.1, docs/reference.md "Predictor").
 
 Context latents are projected to the predictor width; one learned future query (zero init) is
 repeated at every target position; learned view embeddings are added to both.  Each pre-norm block
@@ -8,7 +8,7 @@ condition sequence [text tokens; state token], and a GELU MLP.  The output is LN
 
 The layer-wise context interface (paper Sec. 3.2) is, at every layer j, the self-attention keys (with
 RoPE) and values at the context positions, computed from the normalized block input and not
-detached.  With ``future_queries=False`` (paper Table 7, context-only) the sequence is the context alone
+detached.  With ``future_queries=False`` (paper Table 9, context-only) the sequence is the context alone
 and no future latents are predicted.
 
 Shape letters as in ``vjepa_wam/constants.py``; Nc / Nf: context / future tokens.
@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from vjepa_wam.models.cache import KV, ConditionKV
 from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights
 from vjepa_wam.nn.attention import merge_heads, split_heads
 from vjepa_wam.nn.rope import apply_rope, grid_coords, rope_tables, view_index
@@ -63,7 +64,7 @@ class TokenGeometry:
 
 @dataclass
 class PredictorConfig:
-    """Future predictor hyper-parameters (paper Table 5; REFERENCE "Predictor").
+    """Future predictor hyper-parameters (paper Table 7; docs/reference.md "Predictor").
 
     Args:
         depth: transformer blocks; must equal the action expert's depth.
@@ -72,7 +73,7 @@ class PredictorConfig:
         head_dim: channels per head.
         mlp_ratio: GELU MLP expansion.
         cond_heads: condition cross-attention heads (head dim ``head_dim``).
-        future_queries: False gives the context-only control of paper Table 7.
+        future_queries: False gives the context-only control of paper Table 9.
         canonical_grid: rows/columns are rescaled to this grid for RoPE.
         qkv_bias: biases on the attention projections.
         grad_checkpointing: recompute each block in the backward pass (activation checkpointing).
@@ -116,16 +117,27 @@ class PredictorBlock(nn.Module):
         x_BNM: torch.Tensor,
         rope: tuple[torch.Tensor, torch.Tensor],
         n_context: int,
-        cond_BLM: torch.Tensor,
-        cond_mask_BL: torch.Tensor,
+        cond_kv: KV,
+        cond_mask_BL: torch.Tensor | None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns the updated tokens and the interface (K with RoPE, V) at the context positions."""
+        """Returns the updated tokens and the interface (K with RoPE, V) at the context positions.
+
+        ``cond_kv`` is this block's condition K/V (:meth:`CrossAttention.keys_values`).
+        """
         q, k, v = (split_heads(t, self.heads) for t in self.qkv(self.norm1(x_BNM)).chunk(3, dim=-1))
         q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         x_BNM = x_BNM + self.proj(merge_heads(F.scaled_dot_product_attention(q, k, v)))
-        x_BNM = x_BNM + self.cross(self.norm2(x_BNM), cond_BLM, cond_mask_BL)
+        x_BNM = x_BNM + self.cross(self.norm2(x_BNM), cond_kv, cond_mask_BL)
         x_BNM = x_BNM + self.mlp(self.norm3(x_BNM))
         return x_BNM, k[:, :, :n_context], v[:, :, :n_context]
+
+    def context_kv(self, x_ctx_BNM: torch.Tensor, rope_ctx: tuple[torch.Tensor, torch.Tensor]) -> KV:
+        """The interface alone (K with RoPE, V of the context tokens), as :meth:`forward` returns it: all that the
+        expert reads of the last block when the future latents are not decoded."""
+        inner = self.proj.in_features
+        bias = None if self.qkv.bias is None else self.qkv.bias[inner:]
+        k, v = F.linear(self.norm1(x_ctx_BNM), self.qkv.weight[inner:], bias).chunk(2, dim=-1)
+        return apply_rope(split_heads(k, self.heads), *rope_ctx), split_heads(v, self.heads)
 
 
 class FuturePredictor(nn.Module):
@@ -171,7 +183,8 @@ class FuturePredictor(nn.Module):
         init_weights(self)
         nn.init.trunc_normal_(self.view_embed, std=0.02)
         nn.init.zeros_(self.mask_token)
-        for layer, block in enumerate(self.blocks, start=1):  # REFERENCE: scale block outputs 1/sqrt(3 layer)
+        # block outputs scaled by 1/sqrt(3 layer) (docs/reference.md "Predictor")
+        for layer, block in enumerate(self.blocks, start=1):
             for proj in (block.proj, block.cross.proj, block.mlp[2]):
                 proj.weight.data.div_(math.sqrt(3.0 * layer))
 
@@ -192,18 +205,38 @@ class FuturePredictor(nn.Module):
             x = torch.cat([x, queries.to(x.dtype)], dim=1)
         return x + self.view_embed[self.views_N].to(x.dtype)
 
+    def prompt_kv(self, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor | None) -> ConditionKV:
+        """Per-layer text K/V of an instruction (cacheable per prompt); ``text_mask_BL`` None: all tokens valid."""
+        return self.condition.prompt_kv([b.cross for b in self.blocks], text_BLE, text_mask_BL)
+
+    def condition_kv(self, prompt: ConditionKV, state_BS: torch.Tensor) -> ConditionKV:
+        """Per-layer [text; state] K/V of one decision."""
+        return self.condition.condition_kv([b.cross for b in self.blocks], prompt, state_BS)
+
+    def run(self, context_BND: torch.Tensor, cond: ConditionKV, decode_future: bool = True) -> PredictorOutput:
+        """The predictor pass over precomputed condition K/V.
+
+        ``decode_future=False`` stops at the last block's interface (:meth:`PredictorBlock.context_kv`): its
+        attention output, cross-attention and MLP, the final norm and the future head feed only the decoded
+        future latents, which are then None.
+        """
+        x = self.embed_tokens(context_BND)
+        interface: Interface = []
+        rope, nc = (self.rope_cos, self.rope_sin), self.n_context
+        full = self.blocks if decode_future else self.blocks[:-1]
+        for block, kv in zip(full, cond.layers):
+            if self.cfg.grad_checkpointing and self.training:
+                x, k, v = checkpoint(block, x, rope, nc, kv, cond.mask_BL, use_reentrant=False)
+            else:
+                x, k, v = block(x, rope, nc, kv, cond.mask_BL)
+            interface.append((k, v))
+        if not decode_future:
+            interface.append(self.blocks[-1].context_kv(x[:, :nc], (self.rope_cos[:nc], self.rope_sin[:nc])))
+            return PredictorOutput(None, interface)
+        future = self.out_proj(self.norm(x[:, nc:])) if self.cfg.future_queries else None
+        return PredictorOutput(future, interface)
+
     def forward(
         self, context_BND: torch.Tensor, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor, state_BS: torch.Tensor
     ) -> PredictorOutput:
-        cond, cond_mask = self.condition(text_BLE, text_mask_BL, state_BS)
-        x = self.embed_tokens(context_BND)
-        interface: Interface = []
-        rope = (self.rope_cos, self.rope_sin)
-        for block in self.blocks:
-            if self.cfg.grad_checkpointing and self.training:
-                x, k, v = checkpoint(block, x, rope, self.n_context, cond, cond_mask, use_reentrant=False)
-            else:
-                x, k, v = block(x, rope, self.n_context, cond, cond_mask)
-            interface.append((k, v))
-        future = self.out_proj(self.norm(x[:, self.n_context :])) if self.cfg.future_queries else None
-        return PredictorOutput(future, interface)
+        return self.run(context_BND, self.condition_kv(self.prompt_kv(text_BLE, text_mask_BL), state_BS))

@@ -1,7 +1,7 @@
 """WorldActionModel: the future predictor and the action expert composed (paper Sec. 3.3).
 
-``loss(batch)`` returns L_action (masked flow-matching MSE, Eq. 10), L_future (L1 to the layer-normed
-targets, Eq. 9) and the total L_action + lambda_future * L_future (Eq. 11).  ``predict_actions`` is
+``loss(batch)`` returns L_action (masked flow-matching MSE, Eq. 8), L_future (L1 to the layer-normed
+targets, Eq. 7) and the total L_action + lambda_future * L_future (Eq. 9).  ``predict_actions`` is
 imagine-then-act: one predictor pass builds the context interface, which is cached while 10 Euler steps
 evaluate only the expert.
 
@@ -18,7 +18,8 @@ from torch import nn
 
 from vjepa_wam import constants as K
 from vjepa_wam.models.action_expert import ActionExpert, ActionExpertConfig
-from vjepa_wam.models.flow import euler_sample, interpolate, masked_mse, sample_tau
+from vjepa_wam.models.cache import ActionContext, JointKV, PromptKV
+from vjepa_wam.models.flow import euler_sample, flow_time, interpolate, masked_mse, sample_tau
 from vjepa_wam.models.predictor import FuturePredictor, PredictorConfig, TokenGeometry
 
 
@@ -30,7 +31,7 @@ class WAMLosses(NamedTuple):
 
 
 def future_l1(pred_BND: torch.Tensor, target_BND: torch.Tensor) -> torch.Tensor:
-    """Paper Eq. 9: mean L1 between predicted and (layer-normed) target future latents."""
+    """Paper Eq. 7: mean L1 between predicted and (layer-normed) target future latents."""
     return (pred_BND.float() - target_BND.float()).abs().mean()
 
 
@@ -79,7 +80,7 @@ class WorldActionModel(nn.Module):
         b = actions.shape[0]
         noise = torch.randn(actions.shape, generator=generator, device=actions.device, dtype=actions.dtype)
         tau = sample_tau(b, actions.device, generator)
-        cond = self.expert.condition_tokens(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK], batch[K.STATE])
+        cond = self.expert.condition_kv(self.expert.prompt_kv(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK]), batch[K.STATE])
         velocity = self.expert(interpolate(actions, noise, tau), tau, pred.interface, cond, mask)
         l_action = masked_mse(velocity, actions - noise, mask)
         if pred.future_BND is None:
@@ -87,6 +88,23 @@ class WorldActionModel(nn.Module):
         else:
             l_future = future_l1(pred.future_BND, batch[K.TARGET_LATENTS])
         return WAMLosses(l_action, l_future, l_action + lambda_future * l_future, pred.future_BND)
+
+    def prompt_kv(self, text_BLE: torch.Tensor, text_mask_BL: torch.Tensor | None) -> PromptKV:
+        """An instruction's text K/V for every predictor and expert layer (what a prompt cache keeps)."""
+        return PromptKV(self.predictor.prompt_kv(text_BLE, text_mask_BL), self.expert.prompt_kv(text_BLE, text_mask_BL))
+
+    def action_context(
+        self, context_BND: torch.Tensor, state_BS: torch.Tensor, prompt: PromptKV, decode_future: bool = True
+    ) -> ActionContext:
+        """Imagine: one predictor pass and the expert's condition K/V, cached for every Euler step of a decision.
+
+        Under ``torch.no_grad`` each layer's interface sits in a joint K/V buffer with room for the chunk's
+        action K/V (:class:`JointKV`); ``decode_future=False`` skips the future head (``future_BND`` None).
+        """
+        pred = self.predictor.run(context_BND, self.predictor.condition_kv(prompt.predictor, state_BS), decode_future)
+        chunk = None if torch.is_grad_enabled() else self.expert.chunk
+        joint = [JointKV(k, v, chunk) for k, v in pred.interface]
+        return ActionContext(joint, self.expert.condition_kv(prompt.expert, state_BS), pred.future_BND)
 
     def velocity_fn(
         self,
@@ -97,19 +115,20 @@ class WorldActionModel(nn.Module):
         cached: bool = True,
     ) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
         """The expert's velocity ``v(a_tau_BKA, tau_B)`` of one decision: the function ``predict_actions``
-        integrates, for guided samplers (``vjepa_wam.control.rtc``).  The predictor's interface and the condition
-        tokens are computed once, without gradients (``cached=False``: the interface at every call); the velocity
-        is differentiable in ``a_tau`` when called with gradients enabled.
-        """
-
-        def interface():
-            with torch.no_grad():
-                return self.predictor(context_BND, text_BLE, text_mask_BL, state_BS).interface
-
+        integrates, for guided samplers.  The context (:meth:`action_context`) is computed once, without gradients
+        (``cached=False``: at every call, the naive sampler); the velocity is differentiable in ``a_tau``."""
         with torch.no_grad():
-            cond = self.expert.condition_tokens(text_BLE, text_mask_BL, state_BS)
-        cache = interface() if cached else None
-        return lambda x, tau: self.expert(x, tau, cache or interface(), cond)
+            prompt = self.prompt_kv(text_BLE, text_mask_BL)
+            cache = self.action_context(context_BND, state_BS, prompt) if cached else None
+
+        def velocity(noisy_BKA: torch.Tensor, tau_B: torch.Tensor) -> torch.Tensor:
+            context = cache
+            if context is None:
+                with torch.no_grad():
+                    context = self.action_context(context_BND, state_BS, prompt)
+            return self.expert.velocity(noisy_BKA, self.expert.time_conditioning(tau_B), context)
+
+        return velocity
 
     @torch.no_grad()
     def predict_actions(
@@ -122,7 +141,7 @@ class WorldActionModel(nn.Module):
         noise_BKA: torch.Tensor | None = None,
         cached: bool = True,
     ) -> torch.Tensor:
-        """Imagine-then-act: normalized action chunk (B, K, A).
+        """Imagine-then-act: normalized action chunk (B, K, A), Euler steps of :meth:`velocity_fn`.
 
         ``cached=False`` is the naive reference sampler that reruns the predictor at every Euler step.
         """
@@ -130,4 +149,4 @@ class WorldActionModel(nn.Module):
         if noise_BKA is None:
             noise_BKA = torch.randn(b, self.expert.chunk, self.expert.action_dim, device=context_BND.device)
         velocity = self.velocity_fn(context_BND, text_BLE, text_mask_BL, state_BS, cached)
-        return euler_sample(velocity, noise_BKA, steps)
+        return euler_sample(lambda x, i: velocity(x, flow_time(i, steps, b, x.device)), noise_BKA, steps)
