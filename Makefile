@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
+.PHONY: venv test test-all demo demo-blind demo-shift encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
 
 venv: $(STAMP)
 
@@ -33,6 +33,9 @@ demo: $(STAMP)
 
 demo-blind: $(STAMP)
 	$(PY) -m vjepa_wam.demo --blind
+
+demo-shift: $(STAMP)
+	$(PY) -m vjepa_wam.demo --shift
 
 SCALE    ?= demo
 ENCODERS ?=

@@ -10,9 +10,12 @@
 Every stage is skipped when its output exists (re-running resumes); demonstrations recorded under another task
 layout (``vjepa_wam.sim.demo.task_layout`` in ``demo_gen.json``) are refused with an error that names what differs.
 ``--blind`` trains and evaluates the same recipe with every visual latent zeroed (``make demo-blind``; results in
-``results/demo_blind``).
+``results/demo_blind``).  ``--shift`` evaluates the (trained, or trained first) checkpoint on the ``demo_shift`` suite
+instead (``make demo-shift``): the unshifted episodes and the same scenes under LIBERO-Plus's seven categories of
+distribution shift at three levels (``vjepa_wam.sim.shift``; 4 episodes per instruction and level by default), written
+to ``eval_shift.json`` with a ``shift`` table (per category and level, pooled, next to the unshifted rate).
 
-    python -m vjepa_wam.demo [--blind] [--episodes 450] [--max-steps 2200] [--eval-episodes 12] [--out results/demo]
+    python -m vjepa_wam.demo [--blind] [--shift] [--episodes 450] [--max-steps 2200] [--eval-episodes 12]
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ ENCODER, TEXT_ENCODER = "vjepa2_1_tiny_p16", "minilm_l6"  # as in configs/demo.y
 CLIP_OFFSETS, CHUNK = ("-4", "0", "4", "8", "12", "16"), "16"
 EPISODES = 450  # expert demonstrations: 225 scenes, each with both instructions
 EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)
+SHIFT_EPISODES = 4  # demo_shift episodes per instruction and level: 24 per category, 24 unshifted
 
 
 def _bin(name: str) -> str:
@@ -96,14 +100,16 @@ def check_task_layout(summary_path: Path, data_root: Path) -> None:
 
 
 def train_and_evaluate(data_root: Path, out: Path, log: list[dict], overrides: Sequence[str] = (),
-                       max_steps: int | None = None, eval_episodes: int | None = None) -> dict:
-    """``vjepa-wam fit`` then ``vjepa-wam validate`` with rollouts; returns the per-episode records of validate."""
+                       max_steps: int | None = None, eval_episodes: int | None = None, suite: str | None = None) -> dict:
+    """``vjepa-wam fit`` then ``vjepa-wam validate`` with rollouts (on ``suite``, default the config's); returns the
+    per-episode records of validate."""
     cli = _bin("vjepa-wam")
     runs = out / "runs"
     common = ["--config", str(DEMO_CONFIG), "--data.init_args.root", str(data_root),
               "--trainer.logger.init_args.save_dir", str(runs), *overrides]
     if eval_episodes is not None:
         common += [f"--trainer.callbacks.episodes_per_task={eval_episodes}"]
+    evaluate = [f"--trainer.callbacks.suite={suite}"] if suite else []
     ckpt = _last_checkpoint(runs)
     if ckpt is None:
         extra = [] if max_steps is None else ["--trainer.max_steps", str(max_steps)]
@@ -111,7 +117,7 @@ def train_and_evaluate(data_root: Path, out: Path, log: list[dict], overrides: S
         ckpt = _last_checkpoint(runs)
     if ckpt is None:
         raise FileNotFoundError(f"training wrote no checkpoint under {runs}")
-    run([cli, "validate", *common, "--ckpt_path", str(ckpt)], log)
+    run([cli, "validate", *common, *evaluate, "--ckpt_path", str(ckpt)], log)
     results = sorted(runs.glob("*/version_*/rollouts/*/episodes.jsonl"), key=lambda p: p.stat().st_mtime)
     if not results:
         raise FileNotFoundError(f"validate wrote no rollout results under {runs}")
@@ -126,18 +132,26 @@ def _last_checkpoint(runs: Path) -> Path | None:
 
 
 def eval_json(results: dict, seconds: float) -> dict:
-    """The demo's summary: pooled success, episode count, success per instruction, wall time."""
+    """The demo's summary: success rate, episode count and success per instruction of the unshifted episodes, wall
+    time; with shifted episodes also ``shift`` (``vjepa_wam.sim.shift.shift_tables``: unshifted, per category and level,
+    pooled)."""
+    from vjepa_wam.sim.shift import shift_tables
+
     records = results["records"]
+    unshifted = [r for r in records if not r.get("category")]
     per_instruction: dict[str, list[bool]] = {}
-    for r in records:
+    for r in unshifted:
         per_instruction.setdefault(r.get("instruction") or r["task"], []).append(bool(r["success"]))
-    return {
-        "success_rate": sum(bool(r["success"]) for r in records) / max(1, len(records)),
-        "episodes": len(records),
+    summary = {
+        "success_rate": sum(bool(r["success"]) for r in unshifted) / max(1, len(unshifted)),
+        "episodes": len(unshifted),
         "per_instruction": {k: sum(v) / len(v) for k, v in sorted(per_instruction.items())},
         "seconds": round(seconds, 1),
         "rollouts": results["directory"],
     }
+    if shift := shift_tables(records):
+        summary["shift"] = shift
+    return summary
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -148,6 +162,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--max-steps", type=int, default=None, help="training steps (default: configs/demo.yaml)")
     ap.add_argument("--eval-episodes", type=int, default=None, help="rollouts per instruction (default: config)")
     ap.add_argument("--blind", action="store_true", help="the blind control: every visual latent zeroed")
+    ap.add_argument("--shift", action="store_true", help="evaluate on the demo_shift suite (eval_shift.json)")
     ap.add_argument("--fresh", action="store_true", help="delete the previous run of this output folder first")
     args = ap.parse_args(argv)
     out = REPO / (args.out or ("results/demo_blind" if args.blind else "results/demo"))
@@ -157,13 +172,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     start, log = time.monotonic(), []
     prepare_data(data_root, data_root.parent / "raw", args.episodes, log)
     overrides = ["--model.init_args.blind", "true"] if args.blind else []
-    results = train_and_evaluate(data_root, out, log, overrides, args.max_steps, args.eval_episodes)
+    eval_episodes = args.eval_episodes if args.eval_episodes is not None or not args.shift else SHIFT_EPISODES
+    results = train_and_evaluate(data_root, out, log, overrides, args.max_steps, eval_episodes,
+                                 "demo_shift" if args.shift else None)
     summary = {**eval_json(results, time.monotonic() - start), "blind": args.blind, "steps": log,
                "date": time.strftime("%Y-%m-%d")}
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "eval.json", summary)
+    path = out / ("eval_shift.json" if args.shift else "eval.json")
+    write_json_atomic(path, summary)
     print(f"success_rate {summary['success_rate']:.2f} over {summary['episodes']} episodes "
-          f"({summary['per_instruction']}) in {summary['seconds']:.0f} s -> {out / 'eval.json'}")
+          f"({summary['per_instruction']}) in {summary['seconds']:.0f} s -> {path}")
+    if "shift" in summary:
+        shift = summary["shift"]
+        print(f"unshifted {shift['in_distribution']['success_rate']:.2f}, shifted {shift['shifted']['success_rate']:.2f}: "
+              + ", ".join(f"{c} {r['success_rate']:.2f}" for c, r in shift["per_category"].items()))
     return summary
 
 

@@ -6,6 +6,7 @@ import json
 
 import lightning as L
 import numpy as np
+import pytest
 import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -72,3 +73,29 @@ def test_callback_logs_success_scalars_and_writes_results(tmp_path):
     assert events.Scalars("rollout/success")[-1].value == results["success_rate"]
     assert any(tag.startswith("rollout/video/demo/red") for tag in events.Tags()["images"])
     assert module.policies[0].requests >= 2
+
+
+def test_a_shift_suite_reports_each_category_next_to_the_unshifted_rate(tmp_path):
+    loader = DataLoader(TensorDataset(torch.randn(2, 2)), batch_size=2)
+    callback = RolloutEvaluation(suite="demo_shift", env_kwargs={"max_steps": 8}, episodes_per_task=1, num_workers=1,
+                                 video_episodes=0, timeout_s=120,
+                                 suite_kwargs={"categories": ["language", "noise"], "levels": [1, 3]})
+    module = TinyModule()
+    trainer = L.Trainer(logger=TensorBoardLogger(tmp_path, name="run"), callbacks=[callback],
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False,
+                        accelerator="cpu")
+    trainer.validate(module, loader)
+    run_dir = tmp_path / "run" / "version_0"
+    results = json.loads((run_dir / "rollouts" / "0" / "results.json").read_text())
+    shift = results["shift"]
+    assert shift["in_distribution"]["episodes"] == 4 and shift["shifted"]["episodes"] == 8
+    assert set(shift["per_category"]) == {"language", "noise"} and set(shift["per_level"]["noise"]) == {"1", "3"}
+    records = [json.loads(line) for line in (run_dir / "rollouts" / "0" / "episodes.jsonl").read_text().splitlines()]
+    prompts = {r["instruction"] for r in records if r["category"] == "language"}
+    assert prompts and not prompts & {"reach the red cube", "reach the green cube"}  # the policy read paraphrases
+    events = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    events.Reload()
+    scalars = set(events.Tags()["scalars"])
+    assert {"rollout/shift/in_distribution/success", "rollout/shift/pooled/success", "rollout/shift/noise/success",
+            "rollout/shift/language/level_3/success", "rollout/category/noise/success"} <= scalars
+    assert events.Scalars("rollout/shift/pooled/success")[-1].value == pytest.approx(shift["shifted"]["success_rate"])

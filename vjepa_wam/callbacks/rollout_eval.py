@@ -4,8 +4,9 @@ At the configured cadence (every N epochs and/or steps, never in the sanity chec
 ``validate``/``test``, rank 0 asks the LightningModule for ``pl_module.rollout_policy(noise_seed=...)`` (a
 :class:`vjepa_wam.sim.Policy`), runs :func:`vjepa_wam.sim.run_evaluation` on the suite's episodes, and logs
 ``rollout/success`` (pooled), ``rollout/<suite>/success``, ``rollout/<suite>/<task>/success`` and
-``rollout/category/<category>/success`` through torchmetrics, a few rollout videos as animated images
-(``rollout/video/<episode>``), and writes ``episodes.jsonl`` + ``results.json`` (+ videos, worker logs)
+``rollout/category/<category>/success`` through torchmetrics (a shift suite such as ``demo_shift`` adds
+``rollout/shift/{in_distribution,pooled,<category>,<category>/level_<n>}/success``: ``vjepa_wam.sim.shift``), a
+few rollout videos as animated images (``rollout/video/<episode>``), and writes ``episodes.jsonl`` + ``results.json`` (+ videos, worker logs)
 under ``<trainer.log_dir>/rollouts/<global step>/``.  Other ranks wait at a barrier.
 
 Videos go to TensorBoard as GIF image summaries, which is what ``SummaryWriter.add_video`` writes, without
@@ -26,6 +27,7 @@ import torch
 from lightning.pytorch.trainer.states import TrainerFn
 
 from vjepa_wam.sim import EvalSummary, list_episodes, run_evaluation
+from vjepa_wam.sim.shift import shift_scalars, shift_tables
 
 VIDEO_FPS = 10
 
@@ -149,7 +151,8 @@ class RolloutEvaluation(L.Callback):
         if trainer.is_global_zero:
             summary = self._run(trainer, pl_module)
             self.last_summary = summary
-            for tag, value in success_metrics(summary).items():
+            shifted = {tag: torch.tensor(value) for tag, value in shift_scalars(summary.records).items()}
+            for tag, value in {**success_metrics(summary), **shifted}.items():
                 pl_module.log(tag, value, rank_zero_only=True)  # step/epoch level chosen by the calling hook
             self._log_videos(trainer, summary)
         trainer.strategy.barrier("rollout_evaluation")
@@ -182,6 +185,8 @@ class RolloutEvaluation(L.Callback):
             "success_rate": summary.success_rate,
             "tables": summary.tables,
         }
+        if shift := shift_tables(summary.records):
+            results["shift"] = shift
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, sort_keys=True) + "\n")
         return summary
 

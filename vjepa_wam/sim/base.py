@@ -281,6 +281,7 @@ register_env("libero", "vjepa_wam.sim.libero:LiberoEnv",
 register_env("libero_plus", "vjepa_wam.sim.libero_plus:LiberoPlusEnv")
 register_env("robocasa_gr1", "vjepa_wam.sim.robocasa_gr1:RoboCasaGR1Env")
 register_env("demo", "vjepa_wam.sim.demo:DemoEnv")
+register_env("demo_shift", "vjepa_wam.sim.demo:DemoEnv", categories="all")  # LIBERO-Plus's seven shift categories
 
 
 # -- the episode loop -----------------------------------------------------------------------------------

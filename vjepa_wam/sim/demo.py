@@ -33,17 +33,21 @@ Rendering skips reflections (llvmpipe renders them with an extra pass: 45 -> 19 
 
 The episode's target is ``TARGETS[seed % 2]``: the listing gives each task its own seeds, disjoint from
 the demonstration seeds (``EVAL_SEED_OFFSET``), and episode i of each task shares its scene.
+
+The ``demo_shift`` suite evaluates the same task under LIBERO-Plus's seven categories of distribution shift
+(``shift`` option; ``vjepa_wam.sim.shift`` defines them and their levels, ``vjepa_wam.sim.demo_shift`` applies them).
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Observation, SimEnv, quat_xyzw_to_axis_angle, select_tasks
+from vjepa_wam.sim.shift import CATEGORIES, LEVELS, Shift, shift_episodes
 
 TARGETS = ("red", "green")
 INSTRUCTIONS = {"red": "reach the red cube", "green": "reach the green cube"}
@@ -92,12 +96,19 @@ def _look_at_quat(pos: np.ndarray, target: np.ndarray) -> np.ndarray:
     return quat
 
 
-def _make_scene(control_hz: int) -> Any:
+def _make_scene(control_hz: int, distractors: int = 0) -> Any:
+    """robosuite's ``Stack`` scene with the demo's camera and cube sizes (``distractors`` extra boxes: the layout
+    shift's scene, ``vjepa_wam.sim.demo_shift``)."""
     import robosuite
     from robosuite.controllers import load_controller_config
 
     controller = load_controller_config(default_controller="OSC_POSE")
-    env = robosuite.make("Stack", robots="Panda", controller_configs=controller, has_renderer=False,
+    scene: dict[str, Any] = {"env_name": "Stack"}
+    if distractors:
+        from vjepa_wam.sim.demo_shift import distractor_scene
+
+        scene = {"env_name": distractor_scene().__name__, "distractors": distractors}
+    env = robosuite.make(**scene, robots="Panda", controller_configs=controller, has_renderer=False,
                          has_offscreen_renderer=True, use_camera_obs=False, control_freq=control_hz,
                          horizon=10_000, ignore_done=True, hard_reset=False, reward_shaping=False)
     model = env.sim.model
@@ -135,11 +146,13 @@ class DemoEnv(SimEnv):
         random_start: start the gripper at a random point above the table (False: robosuite's home pose).
         floor: a workspace floor ``FLOOR_M`` above the table (z actions that would go below are raised).
         cull: skip drawing geoms wholly outside the camera's view (identical frames, about 12% cheaper here).
+        shift: a distribution shift (``vjepa_wam.sim.shift.Shift.to_dict()``: category, level, seed) drawn anew for
+            each episode from its seed (``vjepa_wam.sim.demo_shift``); None: the task as trained.
     """
 
     def __init__(self, cameras: Sequence[str] = ("agentview",), image_size: int = 64, max_steps: int = 80,
                  exec_steps: int = 8, past_offset: int = 4, blind: bool = False, random_start: bool = True,
-                 floor: bool = True, cull: bool = True) -> None:
+                 floor: bool = True, cull: bool = True, shift: Mapping[str, Any] | None = None) -> None:
         unknown = set(cameras) - set(DEMO_CAMERAS)
         if unknown or not cameras:
             raise ValueError(f"demo views {list(cameras)}: expected a non-empty subset of {list(DEMO_CAMERAS)}")
@@ -148,13 +161,19 @@ class DemoEnv(SimEnv):
                             binarize_gripper=True, gripper_index=-1, fps=20)
         self.blind, self.random_start = blind, random_start
         self.floor_z = TABLE_TOP_Z + FLOOR_M if floor else None
-        self._env = _make_scene(self.spec.fps)
+        from vjepa_wam.sim.demo_shift import DemoShifter, distractor_count
+
+        self.shift = Shift.from_dict(shift) if shift is not None else None
+        self._env = _make_scene(self.spec.fps, distractor_count(self.shift))
         self.cull = cull
         geomgroup = np.asarray(self.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
         self._drawn_groups, self._hidden_group = geomgroup, int(np.flatnonzero(~geomgroup)[0])
         self.target = TARGETS[0]
+        self.instruction = INSTRUCTIONS[self.target]
         self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
         self._last: Observation | None = None
+        self._shifter = DemoShifter(self, self.shift) if self.shift is not None else None
+        self._frame = 0  # env steps since reset (the noise shift draws each frame's noise from it)
 
     # -- privileged state (expert, success) ------------------------------------------------------------
     @property
@@ -240,7 +259,10 @@ class DemoEnv(SimEnv):
             image = self.sim.render(camera_name=camera, width=side, height=side)
         finally:
             groups[hidden] = shown
-        return np.ascontiguousarray(image[::-1])
+        image = np.ascontiguousarray(image[::-1])
+        if self._shifter is not None:
+            image = self._shifter.frame(image, self._frame, list(DEMO_CAMERAS).index(view))
+        return image
 
     def _outside_view(self, camera_id: int) -> np.ndarray:
         """Drawn geoms whose bounding spheres lie wholly outside the camera's view frustum.
@@ -265,7 +287,7 @@ class DemoEnv(SimEnv):
         state = self.robot_state()
         return Observation({c: self.render(c) for c in self.spec.cameras},
                            np.concatenate([state["eef_pos"], state["eef_axis_angle"], state["gripper_qpos"]])
-                           .astype(np.float32), INSTRUCTIONS[self.target])
+                           .astype(np.float32), self.instruction)
 
     def reset(self, seed: int | None = None, init_state: int | None = None, render: bool = True) -> Observation | None:
         seed = 0 if seed is None else int(seed)
@@ -277,16 +299,26 @@ class DemoEnv(SimEnv):
         context = self.sim._render_context_offscreen
         context.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.target = TARGETS[seed % len(TARGETS)]
-        self.spoiled, self._last = False, None
+        self.instruction = INSTRUCTIONS[self.target]
+        self.spoiled, self._last, self._frame = False, None, 0
+        start_offset = None
+        if self._shifter is not None:
+            start_offset = self._shifter.on_reset(seed)
+            self.instruction = self._shifter.instruction(self.target, TARGETS) or self.instruction
         self._travel_z = float(self.eef_position()[2])
+        if start_offset is not None:
+            self._travel_z += float(start_offset[2])
         if self.random_start:
-            self._move_to_start(np.random.default_rng((seed, 1)))
+            self._move_to_start(np.random.default_rng((seed, 1)), start_offset)
         return self.observation() if render else None
 
-    def _move_to_start(self, rng: np.random.Generator) -> None:
+    def _move_to_start(self, rng: np.random.Generator, offset: np.ndarray | None = None) -> None:
         """Drives the gripper (unrendered) to a random point at the start height, so that neither the start
-        state nor the direction the gripper has been moving tells where the target is: only vision does."""
+        state nor the direction the gripper has been moving tells where the target is: only vision does
+        (``offset``: the robot_init shift's move of that point)."""
         goal = np.array([rng.uniform(*START_X), rng.uniform(*START_Y), self._travel_z])
+        if offset is not None:
+            goal[:2] += offset[:2]
         action = np.zeros(7)
         action[6] = 1.0
         for _ in range(START_STEPS):
@@ -301,6 +333,7 @@ class DemoEnv(SimEnv):
         if self.floor_z is not None:  # workspace floor: the controller never drives the tip below it
             action[2] = max(action[2], (self.floor_z - self.eef_position()[2]) * GAIN)
         self._env.step(action)
+        self._frame += 1
         success = self.in_zone(self.target)
         self.spoiled = not success and (self.gripper_contact() or self.reached_elsewhere())
         return (self.observation() if render else None), success
@@ -324,17 +357,26 @@ class DemoEnv(SimEnv):
 
     @classmethod
     def episodes(cls, tasks: Sequence[str] | None = None, episodes_per_task: int | None = None,
-                 first_seed: int = EVAL_SEED_OFFSET, **options: Any) -> list[EpisodeSpec]:
-        """``episodes_per_task`` (default 10) episodes per target colour, seeds from ``first_seed``."""
+                 first_seed: int = EVAL_SEED_OFFSET, categories: Sequence[str] | str | None = None,
+                 levels: Sequence[int] = LEVELS, shift_seed: int = 0, **options: Any) -> list[EpisodeSpec]:
+        """``episodes_per_task`` (default 10) episodes per target colour, seeds from ``first_seed``.
+
+        With ``categories`` (``"all"``: ``vjepa_wam.sim.shift.CATEGORIES``, the ``demo_shift`` suite): the unshifted
+        episodes, ``episodes_per_task`` (default 4) per target and level, then the same scenes under each category's
+        shift, one block of them per level (``vjepa_wam.sim.shift.shift_episodes``; ``shift_seed`` seeds the draws).
+        """
         if options:
             raise ValueError(f"unknown demo listing options {sorted(options)}")
         if first_seed % len(TARGETS):
             raise ValueError(f"first_seed={first_seed} must be a multiple of {len(TARGETS)} "
                              "(seed % 2 picks the target)")
-        count = 10 if episodes_per_task is None else episodes_per_task
+        default = 10 if categories is None else 4
+        count = (default if episodes_per_task is None else episodes_per_task) * (1 if categories is None else len(levels))
         episodes = []
         for index in select_tasks(TARGETS, tasks, "demo"):
             colour = TARGETS[index]
             seeds = [first_seed + len(TARGETS) * i + index for i in range(count)]
             episodes += [EpisodeSpec(f"demo/{colour}/{s}", "demo", colour, seed=s) for s in seeds]
-        return episodes
+        if categories is None:
+            return episodes
+        return shift_episodes(episodes, CATEGORIES if categories == "all" else list(categories), levels, shift_seed)
