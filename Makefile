@@ -9,7 +9,7 @@ export TRANSFORMERS_OFFLINE := 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: venv test test-all demo demo-blind demo-shift encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
+.PHONY: venv test test-all demo demo-blind demo-shift encoder-pretrain encoder-sweep ablations tensorboard bench-inference bench-latency bench-encoders bench-data bench-train bench-rollout bench-render clean
 
 venv: $(STAMP)
 
@@ -39,6 +39,11 @@ demo-shift: $(STAMP)
 
 SCALE    ?= demo
 ENCODERS ?=
+# Tiny encoders trained here by their families' objectives (15 min each), probed against their random twins;
+# those that beat them are shipped into vjepa_wam/encoders/weights/ (docs/encoders_pretraining.md).
+encoder-pretrain: $(STAMP)
+	$(PY) -m vjepa_wam.encoder_pretrain --ship $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
+
 encoder-sweep: $(STAMP)
 	$(PY) -m vjepa_wam.sweep encoders --scale $(SCALE) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
 

@@ -10,7 +10,7 @@ from vjepa_wam.cli import run_cli as main
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_FRAGMENTS = ["configs/tiny/libero_rollout.yaml"]
-FULL = sorted(str(p.relative_to(REPO)) for p in (REPO / "configs").glob("*.yaml")) + sorted(
+FULL = sorted(str(p.relative_to(REPO)) for d in ("", "encoder_pretrain") for p in (REPO / "configs" / d).glob("*.yaml")) + sorted(
     str(p.relative_to(REPO)) for p in (REPO / "configs/tiny").glob("*.yaml") if str(p.relative_to(REPO)) not in TINY_FRAGMENTS
 )
 FRAGMENTS = sorted(

@@ -6,7 +6,8 @@ at import; they are imported on first use, and heavy backends (timm, transformer
 the builders, so ``import vjepa_wam.encoders`` stays light.
 
 Every build runs under a fixed RNG seed, so a tiny (random-init) encoder is bit-identical across
-processes: the demo and the latent cache rely on that.
+processes: the demo and the latent cache rely on that.  Entries marked ``pretrained`` load weights trained here
+(``vjepa_wam.encoders.pretrained``) by default.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ FAMILY_MODULES = (
     "vjepa_wam.encoders.dino",
     "vjepa_wam.encoders.wan",
     "vjepa_wam.encoders.internvideo",
+    "vjepa_wam.encoders.pretrained",  # last: its entries extend the tiny entries above
 )
 BUILD_SEED = 0
 
@@ -44,6 +46,8 @@ class EncoderEntry:
         builder: callable ``(name, contract, weights, **options) -> FrozenEncoder``.
         weight_format: the official weight layout(s) ``weights`` may point to.
         description: one line for ``vjepa-wam encoders``.
+        pretrained: the default weights are trained ones shipped with the package (``vjepa_wam.encoders.pretrained``);
+            False: official weights must be given, or the seeded random init is used.
     """
 
     name: str
@@ -52,6 +56,7 @@ class EncoderEntry:
     builder: Builder
     weight_format: str
     description: str
+    pretrained: bool = False
 
 
 _REGISTRY: dict[str, EncoderEntry] = {}
@@ -141,6 +146,7 @@ def describe_encoders() -> list[dict]:
                 "resolution": c.resolution,
                 "weight_format": entry.weight_format,
                 "description": entry.description,
+                "pretrained": entry.pretrained,
             }
         )
     return rows

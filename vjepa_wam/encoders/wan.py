@@ -51,6 +51,7 @@ TINY_CONFIG = {
     "latents_mean": [0.1 * (i % 5 - 2) for i in range(16)], "latents_std": [1.0 + 0.1 * (i % 3) for i in range(16)],
 }  # fmt: skip
 WEIGHT_FILE = "diffusion_pytorch_model.safetensors"
+CONFIGS = {"wan2_2_vae": WAN22_CONFIG, "wan2_2_vae_tiny": TINY_CONFIG}  # also what encoder pretraining builds
 
 
 class WanVAEEncoder(TubeletEncoder):
@@ -102,13 +103,14 @@ _MEAN, _STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)  # pixels in [-1, 1]
 register_encoder(
     EncoderEntry(
         "wan2_2_vae", "wan2_2_vae", PreprocessContract(224, _MEAN, _STD, 16, 2, (1,), 48),
-        _builder(WAN22_CONFIG), FMT.format(file=WEIGHT_FILE, hub="Wan-AI/Wan2.2-TI2V-5B-Diffusers"),
+        _builder(CONFIGS["wan2_2_vae"]), FMT.format(file=WEIGHT_FILE, hub="Wan-AI/Wan2.2-TI2V-5B-Diffusers"),
         "WAN2.2 VAE encoder (posterior mean, normalized), temporal stride 2",
     )
 )  # fmt: skip
 register_encoder(
     EncoderEntry(
         "wan2_2_vae_tiny", "wan2_2_vae", PreprocessContract(64, _MEAN, _STD, 8, 2, (1,), 16),
-        _builder(TINY_CONFIG), FMT.format(file=WEIGHT_FILE, hub="tests"), "tiny random WAN2.2-style VAE (tests)",
+        _builder(CONFIGS["wan2_2_vae_tiny"]), FMT.format(file=WEIGHT_FILE, hub="tests"),
+        "tiny random WAN2.2-style VAE (tests)",
     )
 )  # fmt: skip

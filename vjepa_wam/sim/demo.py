@@ -148,11 +148,14 @@ class DemoEnv(SimEnv):
         cull: skip drawing geoms wholly outside the camera's view (identical frames, about 12% cheaper here).
         shift: a distribution shift (``vjepa_wam.sim.shift.Shift.to_dict()``: category, level, seed) drawn anew for
             each episode from its seed (``vjepa_wam.sim.demo_shift``); None: the task as trained.
+        distractors: extra boxes in the scene, resting off the table unless moved (``editor``, the pretraining
+            corpus); a layout shift brings its own.
     """
 
     def __init__(self, cameras: Sequence[str] = ("agentview",), image_size: int = 64, max_steps: int = 80,
                  exec_steps: int = 8, past_offset: int = 4, blind: bool = False, random_start: bool = True,
-                 floor: bool = True, cull: bool = True, shift: Mapping[str, Any] | None = None) -> None:
+                 floor: bool = True, cull: bool = True, shift: Mapping[str, Any] | None = None,
+                 distractors: int = 0) -> None:
         unknown = set(cameras) - set(DEMO_CAMERAS)
         if unknown or not cameras:
             raise ValueError(f"demo views {list(cameras)}: expected a non-empty subset of {list(DEMO_CAMERAS)}")
@@ -161,10 +164,10 @@ class DemoEnv(SimEnv):
                             binarize_gripper=True, gripper_index=-1, fps=20)
         self.blind, self.random_start = blind, random_start
         self.floor_z = TABLE_TOP_Z + FLOOR_M if floor else None
-        from vjepa_wam.sim.demo_shift import DemoShifter, distractor_count
+        from vjepa_wam.sim.demo_shift import DemoShifter, SceneEditor, distractor_count
 
         self.shift = Shift.from_dict(shift) if shift is not None else None
-        self._env = _make_scene(self.spec.fps, distractor_count(self.shift))
+        self._env = _make_scene(self.spec.fps, distractor_count(self.shift, distractors))
         self.cull = cull
         geomgroup = np.asarray(self.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
         self._drawn_groups, self._hidden_group = geomgroup, int(np.flatnonzero(~geomgroup)[0])
@@ -172,7 +175,8 @@ class DemoEnv(SimEnv):
         self.instruction = INSTRUCTIONS[self.target]
         self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
         self._last: Observation | None = None
-        self._shifter = DemoShifter(self, self.shift) if self.shift is not None else None
+        self.editor = SceneEditor(self) if self.shift is not None or distractors else None
+        self._shifter = DemoShifter(self.editor, self.shift) if self.editor is not None else None
         self._frame = 0  # env steps since reset (the noise shift draws each frame's noise from it)
 
     # -- privileged state (expert, success) ------------------------------------------------------------

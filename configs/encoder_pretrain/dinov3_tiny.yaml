@@ -1,0 +1,32 @@
+# Encoder pretraining of dinov3_tiny on the simulator video corpus:
+# DINOv3-style: DINOv2's losses plus Gram anchoring from mid-training.
+# run by `make encoder-pretrain` (python -m vjepa_wam.encoder_pretrain), which resumes from the TimeBudget's last.ckpt.
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  precision: 32-true
+  max_steps: 700                  # the schedules' length; TimeBudget caps the wall time
+  log_every_n_steps: 25
+  enable_progress_bar: false
+  enable_checkpointing: false
+  logger:
+    class_path: lightning.pytorch.loggers.TensorBoardLogger
+    init_args: {save_dir: results/pretrain/runs, name: dinov3_tiny, default_hp_metric: false}
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args: {logging_interval: step}
+    - class_path: vjepa_wam.callbacks.TimeBudget
+      init_args: {seconds: 900, dirpath: results/pretrain/dinov3_tiny, every_n_steps: 100}  # last: the driver overrides it
+model:
+  class_path: vjepa_wam.modules.EncoderPretraining
+  init_args:
+    objective: dino
+    encoder: dinov3_tiny
+    options: {gram_weight: 1.0, gram_start: 0.5}
+    lr: 5.0e-4
+    weight_decay: 0.04
+    warmup_fraction: 0.1
+data:
+  class_path: vjepa_wam.data.video_corpus.VideoCorpusDataModule
+  init_args: {root: results/pretrain/corpus, clip_frames: 2, clip_stride: 2, batch_size: 32}

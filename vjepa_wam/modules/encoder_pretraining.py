@@ -1,0 +1,78 @@
+"""The encoder-pretraining stage: one family's objective on the simulator video corpus, under Lightning.
+
+``vjepa-wam fit --config configs/encoder_pretrain/<encoder>.yaml`` trains a tiny registry encoder by its family's
+objective (``vjepa_wam.encoders.pretraining``) on random clips of the corpus (``vjepa_wam.data.video_corpus``);
+``python -m vjepa_wam.encoder_pretrain`` drives all of them, exports the encoders and probes them.  The objective's
+schedules (EMA momentum, teacher temperature) follow ``global_step / trainer.max_steps``; AdamW with linear warm-up
+then cosine decay over ``trainer.max_steps`` (``vjepa_wam.modules.base.warmup_cosine``); a run is bounded in time
+by ``vjepa_wam.callbacks.TimeBudget``, which also checkpoints it for resuming.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import torch
+
+from vjepa_wam.encoders.pretraining import build_objective
+from vjepa_wam.modules.base import CKPT_KEY, warmup_cosine
+
+
+class EncoderPretraining(L.LightningModule):
+    """Trains one encoder by one pretraining objective.
+
+    Args:
+        objective: ``jepa``, ``dino``, ``vae`` or ``video_text`` (``vjepa_wam.encoders.pretraining.OBJECTIVES``).
+        encoder: registry name of the tiny encoder trained (its seeded random init is the starting point).
+        options: the objective's own arguments (see its class).
+        lr: AdamW peak learning rate.
+        weight_decay: AdamW weight decay.
+        betas: AdamW betas.
+        warmup_fraction: share of ``trainer.max_steps`` in linear warm-up.
+    """
+
+    stage = "encoder_pretraining"
+
+    def __init__(self, objective: str = "jepa", encoder: str = "vjepa2_1_tiny_p16", options: dict[str, Any] | None = None,
+                 lr: float = 1e-3, weight_decay: float = 0.04, betas: tuple[float, float] = (0.9, 0.98),
+                 warmup_fraction: float = 0.1) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        self.objective = build_objective(objective, encoder, **(options or {}))
+
+    def progress(self) -> float:
+        total = self.trainer.max_steps if self.trainer.max_steps and self.trainer.max_steps > 0 else 1
+        return min(1.0, self.global_step / total)
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        losses = self.objective.loss(batch, self.progress())
+        self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, prog_bar=False)
+        return losses["loss"]
+
+    def on_train_batch_end(self, *args: Any) -> None:
+        self.objective.after_step(self.progress())
+
+    def configure_optimizers(self) -> dict[str, Any]:
+        params = [p for p in self.objective.parameters() if p.requires_grad]
+        hp = self.hparams
+        optimizer = torch.optim.AdamW(params, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        total = max(1, self.trainer.max_steps)
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: warmup_cosine(step, total, hp.warmup_fraction))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint[CKPT_KEY] = {"stage": self.stage, "encoder": self.hparams.encoder, "objective": self.hparams.objective}
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        meta = checkpoint.get(CKPT_KEY) or {}
+        if meta.get("stage") != self.stage or meta.get("encoder") != self.hparams.encoder:
+            raise ValueError(f"checkpoint of stage {meta.get('stage')!r} (encoder {meta.get('encoder')!r}) cannot resume "
+                             f"{self.stage} of {self.hparams.encoder!r}")
+
+    @classmethod
+    def exported_encoder(cls, checkpoint: str | Path):
+        """The frozen encoder a checkpoint of this stage exports (``objective.export()``)."""
+        module = cls.load_from_checkpoint(str(checkpoint), map_location="cpu")
+        return module.objective.export()
