@@ -37,18 +37,20 @@ demo-blind: $(STAMP)
 demo-shift: $(STAMP)
 	$(PY) -m vjepa_wam.demo --shift
 
-SCALE    ?= demo
+SCALE    ?=
 ENCODERS ?=
 # Tiny encoders trained here by their families' objectives (15 min each), probed against their random twins;
 # those that beat them are shipped into vjepa_wam/encoders/weights/ (docs/encoders_pretraining.md).
 encoder-pretrain: $(STAMP)
 	$(PY) -m vjepa_wam.encoder_pretrain --ship $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
 
+# The pretrained encoders, 3 seeds, in distribution and under the 7 shift categories (hours; SCALE=quick: 1 seed,
+# shorter; SCALE=demo: the single-seed sweep of the random tiny encoders).
 encoder-sweep: $(STAMP)
-	$(PY) -m vjepa_wam.sweep encoders --scale $(SCALE) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
+	$(PY) -m vjepa_wam.sweep encoders --scale $(or $(SCALE),cpu) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
 
 ablations: $(STAMP)
-	$(PY) -m vjepa_wam.sweep ablations --scale $(SCALE)
+	$(PY) -m vjepa_wam.sweep ablations --scale $(or $(SCALE),demo)
 
 LOGDIR ?= runs
 tensorboard: $(STAMP)

@@ -9,8 +9,11 @@ and a re-run skips finished rows.  The Markdown table is rewritten from the CSV 
   registered encoder family.
 * ``--scale paper``: ``configs/libero.yaml`` + ``configs/encoders/<name>.yaml`` with rollouts on LIBERO and
   LIBERO-Plus (needs the real weights under ``$VJEPA_WAM_WEIGHTS/<name>`` and GPUs).
+* ``--scale cpu`` / ``quick``: the encoders pretrained here (default), three seeds (quick: one, shorter), in
+  distribution and under the seven shift categories, with 95% intervals (``vjepa_wam.shift_sweep``;
+  ``benchmarks/results/encoder_sweep_cpu.json``).
 
-    python -m vjepa_wam.sweep encoders [--encoders a b ...] [--scale demo|paper] [--max-steps N]
+    python -m vjepa_wam.sweep encoders [--encoders a b ...] [--scale demo|paper|cpu|quick] [--max-steps N]
     python -m vjepa_wam.sweep ablations [--scale demo|paper]
 """
 
@@ -124,6 +127,10 @@ def sweep_encoders(args: argparse.Namespace) -> list[dict]:
     from vjepa_wam.encoders import build_encoder, encoder_entry
     from vjepa_wam.encoders.registry import parameter_count
 
+    if args.scale in ("cpu", "quick"):
+        from vjepa_wam import shift_sweep
+
+        return shift_sweep.main(args)["rows"]
     names = args.encoders or tiny_encoders()
     columns = ENCODER_COLUMNS if args.scale == "demo" else [c for c in ENCODER_COLUMNS if c != "success_demo"] + [
         "success_libero", "success_libero_plus"]
@@ -172,11 +179,13 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     ap = argparse.ArgumentParser(prog="python -m vjepa_wam.sweep", description=__doc__.split("\n")[0])
     ap.add_argument("kind", choices=["encoders", "ablations"], help="what to sweep")
     ap.add_argument("--encoders", nargs="*", default=None, help="registry names (default: one tiny per family)")
-    ap.add_argument("--scale", choices=["demo", "paper"], default="demo", help="demo task on CPU, or LIBERO")
+    ap.add_argument("--scale", choices=["demo", "paper", "cpu", "quick"], default="demo",
+                    help="demo task on CPU (one seed), LIBERO, or the seeded demo sweep with shifts (cpu, quick)")
     ap.add_argument("--out", default="results", help="where the CSV / Markdown tables and runs go")
     ap.add_argument("--data", default="results/demo/data", help="demo dataset root (demo scale)")
     ap.add_argument("--max-steps", type=int, default=300, help="training steps per run (demo scale)")
     ap.add_argument("--eval-episodes", type=int, default=5, help="rollouts per instruction (demo scale)")
+    ap.add_argument("--results", default=None, help="cpu/quick scale: the JSON (default benchmarks/results/...)")
     args = ap.parse_args(argv)
     return sweep_encoders(args) if args.kind == "encoders" else sweep_ablations(args)
 
