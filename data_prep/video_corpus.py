@@ -195,7 +195,7 @@ def generate(out_dir: str | Path, episodes: int = 120, probe_episodes: int = 100
     """Writes the corpus and probe shards (kept when already there) and ``manifest.json``; returns the manifest."""
     if episodes < 1 or probe_episodes < 1:
         raise ValueError(f"episodes={episodes}, probe_episodes={probe_episodes}: expected >= 1 each")
-    from vjepa_wam.data.shards import write_json_atomic
+    from vjepa_wam.io import write_json_atomic
     from vjepa_wam.sim.demo import DemoEnv
 
     out = Path(out_dir)

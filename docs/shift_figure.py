@@ -11,13 +11,13 @@ show the arm's shifted start; the noise panels the frame as the shifted sensor r
 from __future__ import annotations
 
 import argparse
-import os
 import textwrap
 from pathlib import Path
 
 import numpy as np
 from PIL import Image, ImageDraw
 
+from vjepa_wam.io import atomic_path
 from vjepa_wam.sim.demo import EVAL_SEED_OFFSET, DemoEnv
 from vjepa_wam.sim.shift import CATEGORIES, LEVELS
 
@@ -67,9 +67,8 @@ def main() -> None:
     unshifted = first_frame(args.seed, None)
     for category in args.categories:
         path = args.out / f"{category}.png"
-        tmp = path.with_suffix(".tmp.png")
-        category_sheet(category, args.seed, args.scale, unshifted).save(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            category_sheet(category, args.seed, args.scale, unshifted).save(tmp, format="PNG")
         print(f"{category} -> {path}")
 
 

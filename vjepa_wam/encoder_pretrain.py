@@ -32,8 +32,8 @@ from typing import Any
 
 import yaml
 
-from vjepa_wam.data.shards import write_json_atomic
 from vjepa_wam.demo import REPO, _bin, run
+from vjepa_wam.io import write_json_atomic
 
 CONFIGS = REPO / "configs" / "encoder_pretrain"
 RESULTS = REPO / "benchmarks" / "results" / "encoder_pretraining.json"

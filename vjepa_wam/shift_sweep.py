@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.data.shards import write_json_atomic
+from vjepa_wam.io import write_json_atomic, write_text_atomic
 from vjepa_wam.sim.shift import CATEGORIES
 
 BOOTSTRAP = 2000
@@ -120,9 +120,9 @@ def _fmt(cell: Mapping[str, Any] | None) -> str:
 def markdown(result: Mapping[str, Any]) -> str:
     """Table Q2's layout: in distribution, each shift category, pooled; success % [95% interval]."""
     head = ["encoder", "family", "seeds", "in distribution", *CATEGORIES, "pooled shift"]
-    lines = [f"Encoder sweep ({result['scale']}, {'complete' if result['complete'] else 'partial'}; "
-             f"{result.get('date', '')}, {result.get('machine', '')}): success % [95% bootstrap interval].", "",
-             "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    title = (f"Encoder sweep ({result['scale']}, {'complete' if result['complete'] else 'partial'}; "
+             f"{result.get('date', '')}, {result.get('machine', '')}): success % [95% bootstrap interval].")
+    lines = [title, "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in result["rows"]:
         values = [row["encoder"], row["family"], ",".join(map(str, row["seeds"])), _fmt(row["in_distribution"]),
                   *(_fmt(row["shift"][c]) for c in CATEGORIES), _fmt(row["pooled"])]
@@ -148,15 +148,11 @@ def sweep(encoders: Sequence[str], scale: str, out: Path, results: Path, run_one
             if not done.is_file():
                 done.parent.mkdir(parents=True, exist_ok=True)
                 records = run_one(encoder, seed, plan, done.parent)
-                tmp = done.with_suffix(".tmp")
-                tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-                tmp.replace(done)
+                write_text_atomic(done, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
             runs[encoder][seed] = [json.loads(line) for line in done.read_text().splitlines() if line.strip()]
             result = sweep_json(runs, families, scale, plan.seeds, meta)
             write_json_atomic(results, result)
-            table = results.with_suffix(".md.tmp")
-            table.write_text(markdown(result))
-            table.replace(results.with_suffix(".md"))
+            write_text_atomic(results.with_suffix(".md"), markdown(result))
     return result
 
 

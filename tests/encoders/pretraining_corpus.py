@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vjepa_wam.data.shards import json_bytes, npy_bytes, write_json_atomic, write_tar_atomic
+from vjepa_wam.data.shards import json_bytes, npy_bytes, write_tar_atomic
+from vjepa_wam.io import write_json_atomic
 
 SIDE = 64
 

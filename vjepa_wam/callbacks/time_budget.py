@@ -9,12 +9,13 @@ one step.
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 from typing import Any
 
 import lightning as L
+
+from vjepa_wam.io import atomic_path
 
 
 class TimeBudget(L.Callback):
@@ -54,10 +55,8 @@ class TimeBudget(L.Callback):
 
     def save(self, trainer: L.Trainer) -> None:
         self.dirpath.mkdir(parents=True, exist_ok=True)
-        tmp = self.dirpath / f".last.ckpt.{os.getpid()}.tmp"
-        trainer.save_checkpoint(tmp)
-        if trainer.is_global_zero:
-            os.replace(tmp, self.last)
+        with atomic_path(self.last) as tmp:
+            trainer.save_checkpoint(tmp)
 
     def state_dict(self) -> dict[str, Any]:
         return {"elapsed": self.elapsed}

@@ -39,13 +39,12 @@ def save_weights(encoder: FrozenEncoder, path: Path) -> str:
     from safetensors.torch import save_file
 
     from vjepa_wam.data.shards import sha256_file
+    from vjepa_wam.io import atomic_path
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(weights_state(encoder), str(tmp))
-    digest = sha256_file(tmp)
-    tmp.replace(path)
-    return digest
+    with atomic_path(path) as tmp:
+        save_file(weights_state(encoder), str(tmp))
+    return sha256_file(path)
 
 
 def load_weights(encoder: FrozenEncoder, path: Path) -> None:

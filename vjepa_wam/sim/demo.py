@@ -175,7 +175,8 @@ class DemoEnv(SimEnv):
         self.instruction = INSTRUCTIONS[self.target]
         self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
         self._last: Observation | None = None
-        self.editor = SceneEditor(self) if self.shift is not None or distractors else None
+        edited = self.shift is not None or distractors
+        self.editor = SceneEditor(self, {c: self._cube(c) for c in TARGETS}, TABLE_TOP_Z) if edited else None
         self._shifter = DemoShifter(self.editor, self.shift) if self.editor is not None else None
         self._frame = 0  # env steps since reset (the noise shift draws each frame's noise from it)
 

@@ -22,14 +22,11 @@ corpus's randomized scenes.
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from vjepa_wam.sim import shift as shifts
-
-if TYPE_CHECKING:
-    from vjepa_wam.sim.demo import DemoEnv
 
 DISTRACTOR_COLOURS = ((0.15, 0.35, 0.9), (0.95, 0.8, 0.15), (0.6, 0.25, 0.8))  # blue, yellow, purple
 DISTRACTOR_HALF_M = 0.022
@@ -72,12 +69,18 @@ class SceneEditor:
     """Edits of one :class:`~vjepa_wam.sim.demo.DemoEnv`'s scene, each from the scene as built (nothing accumulates):
     the front camera's pose, the light, material colours and textures, the poses and colours of boxes.
 
-    Used by :class:`DemoShifter` and by the pretraining corpus (``data_prep.video_corpus``)."""
+    Used by :class:`DemoShifter` and by the pretraining corpus (``data_prep.video_corpus``).
 
-    def __init__(self, env: DemoEnv) -> None:
+    Args:
+        env: the :class:`~vjepa_wam.sim.demo.DemoEnv`.
+        cubes: the task's cubes by colour (robosuite ``BoxObject``s).
+        table_top_z: height of the table's top face.
+    """
+
+    def __init__(self, env: Any, cubes: dict[str, Any], table_top_z: float) -> None:
         import mujoco
 
-        self.env, self._mujoco = env, mujoco
+        self.env, self.cubes, self.table_top_z, self._mujoco = env, cubes, table_top_z, mujoco
         model = self.model
         self.camera = model.camera("agentview").id
         self.camera_pos, self.camera_quat = model.cam_pos[self.camera].copy(), model.cam_quat[self.camera].copy()
@@ -211,10 +214,7 @@ class DemoShifter:
             self.editor.paint(name, rng)
 
     def _layout(self) -> None:
-        env = self.env
-        from vjepa_wam.sim.demo import TABLE_TOP_Z, TARGETS
-
-        cubes = [env._cube(colour) for colour in TARGETS]
+        env, cubes = self.env, list(self.editor.cubes.values())
         offsets = shifts.layout_draw(self.shift, self.seed, len(cubes))
         placed = []
         for cube, offset in zip(cubes, offsets):
@@ -227,7 +227,7 @@ class DemoShifter:
                                                 DISTRACTOR_CLEARANCE_M)
         yaws = self.shift.rng(self.seed, 2).uniform(0, 2 * np.pi, size=len(positions))
         for box, xy, yaw in zip(self.editor.distractors, positions, yaws):
-            self.editor.place(box, xy, yaw, TABLE_TOP_Z + DISTRACTOR_HALF_M)
+            self.editor.place(box, xy, yaw, self.editor.table_top_z + DISTRACTOR_HALF_M)
 
     def _robot(self) -> np.ndarray:
         robot = self.env._env.robots[0]

@@ -35,7 +35,7 @@ from torch import nn
 from vjepa_wam.encoders.base import FrozenEncoder
 from vjepa_wam.encoders.pretraining.base import PretrainObjective, ema_copy, ema_update, momentum_at, trainable_encoder
 from vjepa_wam.encoders.vjepa import Block, VJEPAArch, VJEPAEncoder, VJEPAViT
-from vjepa_wam.models.rope import grid_coords
+from vjepa_wam.nn.rope import grid_coords
 
 
 def hierarchy_layers(depth: int, levels: int = 4) -> list[int]:
