@@ -17,13 +17,14 @@ a stride of two stored frames have the demo's 4-step spacing (its clip offsets a
 Each corpus episode stores what a caption needs (``vjepa_wam.encoders.pretraining.corpus.caption``): the gripper's
 position per frame and each object's colour name and position per frame; the video-text objective trains on them.
 
-Probe episodes (seeds from ``PROBE_SEED_OFFSET``) are the demo task itself, unshifted: its scenes, its start, the
-scripted expert with noise; frames every 4 steps with the labels a linear probe reads (each cube's cell, the
-gripper's position).
+Probe episodes are the demo task's layout, start and scripted expert (with noise), in frames every 4 steps with the
+labels a linear probe reads (each cube's cell, the gripper's position): ``probe`` (seeds from ``PROBE_SEED_OFFSET``)
+as the task looks, ``probe_varied`` (seeds from ``PROBE_VARIED_SEED_OFFSET``) with the corpus's randomized look
+(camera, light, textures) and 0-3 extra boxes away from the cubes.
 
 Layout under ``--out`` (WebDataset tars: members ``<key>.frames.npy`` (F, H, W, 3) uint8 and ``<key>.meta.json``)::
 
-    corpus-000000.tar ...  probe-000000.tar ...  manifest.json (format, arguments, shards with sha256)
+    corpus-000000.tar ...  probe-000000.tar ...  probe_varied-000000.tar ...  manifest.json (shards with sha256)
 
 CLI: ``python -m data_prep.video_corpus --out results/pretrain/corpus --episodes 120 --probe-episodes 100``.
 Finished shards are kept (a rerun resumes); ``manifest.json`` is written last.
@@ -43,7 +44,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "vjepa_wam.video_corpus/1"
-CORPUS_SEED_OFFSET, PROBE_SEED_OFFSET = 5_000_000, 6_000_000
+CORPUS_SEED_OFFSET, PROBE_SEED_OFFSET, PROBE_VARIED_SEED_OFFSET = 5_000_000, 6_000_000, 7_000_000
 EPISODE_STEPS, FRAME_STRIDE, WAYPOINT_STEPS = 48, 2, 12
 PROBE_STEPS, PROBE_STRIDE = 28, 4
 CAMERA_MOVE_M, CAMERA_TURN_DEG = 0.08, 8.0
@@ -62,9 +63,10 @@ def colour_name(rgb: Sequence[float]) -> str:
     return min(HUES, key=lambda item: abs(item[1] - hue))[0]
 
 
-def _object_positions(rng: np.random.Generator, count: int) -> np.ndarray:
+def _object_positions(rng: np.random.Generator, count: int, fixed: np.ndarray | None = None) -> np.ndarray:
+    """``count`` positions in ``OBJECT_AREA`` at least ``OBJECT_CLEARANCE_M`` apart, starting with ``fixed``."""
     low, high = OBJECT_AREA
-    placed: list[np.ndarray] = []
+    placed: list[np.ndarray] = [] if fixed is None else list(fixed)
     while len(placed) < count:
         xy = rng.uniform(low, high)
         if all(np.linalg.norm(xy - p) >= OBJECT_CLEARANCE_M for p in placed):
@@ -72,22 +74,37 @@ def _object_positions(rng: np.random.Generator, count: int) -> np.ndarray:
     return np.stack(placed)
 
 
-def randomize_scene(env: Any, rng: np.random.Generator) -> list[tuple[Any, str]]:
-    """Objects, camera, light and textures of one corpus episode; returns the visible boxes with colour names."""
+def _extra_boxes(env: Any, rng: np.random.Generator) -> list[tuple[Any, str]]:
+    """0-3 distractor boxes of random colours (the others stay hidden), with their colour names."""
     from vjepa_wam.sim import shift as shifts
-    from vjepa_wam.sim.demo import TABLE_TOP_Z, TARGETS
-    from vjepa_wam.sim.demo_shift import BACKGROUND_MATERIALS, TABLE_MATERIAL
 
     editor = env.editor
     editor.hide_distractors()
-    extra = editor.distractors[: int(rng.integers(len(editor.distractors) + 1))]
-    boxes = [(env._cube(c), c) for c in TARGETS]
-    for box in extra:
+    boxes = []
+    for box in editor.distractors[: int(rng.integers(len(editor.distractors) + 1))]:
         rgb = shifts.random_colour(rng)
         editor.colour(box, rgb)
         boxes.append((box, colour_name(rgb)))
+    return boxes
+
+
+def randomize_scene(env: Any, rng: np.random.Generator) -> list[tuple[Any, str]]:
+    """Objects, camera, light and textures of one corpus episode; returns the visible boxes with colour names."""
+    from vjepa_wam.sim.demo import TABLE_TOP_Z, TARGETS
+
+    boxes = [(env._cube(c), c) for c in TARGETS] + _extra_boxes(env, rng)
     for (box, _), xy in zip(boxes, _object_positions(rng, len(boxes))):
-        editor.place(box, xy, rng.uniform(0, 2 * np.pi), TABLE_TOP_Z + float(box.size[2]))
+        env.editor.place(box, xy, rng.uniform(0, 2 * np.pi), TABLE_TOP_Z + float(box.size[2]))
+    randomize_look(env, rng)
+    return boxes
+
+
+def randomize_look(env: Any, rng: np.random.Generator) -> None:
+    """The camera, light and textures of a corpus (or varied probe) episode."""
+    from vjepa_wam.sim import shift as shifts
+    from vjepa_wam.sim.demo_shift import BACKGROUND_MATERIALS, TABLE_MATERIAL
+
+    editor = env.editor
     editor.set_camera(shifts.unit_vector(rng) * rng.uniform(0, CAMERA_MOVE_M),
                       shifts.rotation_matrix(shifts.unit_vector(rng), np.radians(rng.uniform(0, CAMERA_TURN_DEG))))
     turn = shifts.rotation_matrix(shifts.unit_vector(rng), np.radians(rng.uniform(0, 40)))
@@ -105,7 +122,6 @@ def randomize_scene(env: Any, rng: np.random.Generator) -> list[tuple[Any, str]]
         for name in BACKGROUND_MATERIALS:
             editor.paint(name, rng)
     env.sim.forward()
-    return boxes
 
 
 def _waypoint(env: Any, rng: np.random.Generator, boxes: list[tuple[Any, str]]) -> np.ndarray:
@@ -150,13 +166,22 @@ def corpus_episode(env: Any, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
     return np.stack(frames), meta
 
 
-def probe_episode(env: Any, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
-    """One unshifted demo-task episode (noisy expert): frames every ``PROBE_STRIDE`` steps and their labels."""
-    from vjepa_wam.sim.demo import CELL_Y, TARGETS
+def probe_episode(env: Any, seed: int, varied: bool = False) -> tuple[np.ndarray, dict[str, Any]]:
+    """One demo-task episode (noisy expert): frames every ``PROBE_STRIDE`` steps and their labels; ``varied``: with
+    the corpus's randomized look and extra boxes away from the cubes."""
+    from vjepa_wam.sim.demo import CELL_Y, TABLE_TOP_Z, TARGETS
 
     obs = env.reset(seed=seed)
     rng = np.random.default_rng((seed, 43))
     cells = {c: int(np.argmin(np.abs(np.asarray(CELL_Y) - env.cube_position(c)[1]))) for c in TARGETS}
+    if varied:
+        cubes = np.stack([env.cube_position(c)[:2] for c in TARGETS])
+        boxes = _extra_boxes(env, rng)
+        positions = _object_positions(rng, len(boxes) + 2, fixed=cubes)[2:]
+        for (box, _), xy in zip(boxes, positions):
+            env.editor.place(box, xy, rng.uniform(0, 2 * np.pi), TABLE_TOP_Z + float(box.size[2]))
+        randomize_look(env, rng)
+        obs = env.observation()
     frames, eef = [obs.images["agentview"]], [env.eef_position().round(5).tolist()]
     for step in range(1, PROBE_STEPS + 1):
         action = env.expert_action()
@@ -191,10 +216,12 @@ def _write_split(out: Path, prefix: str, make: Any, env: Any, seeds: Sequence[in
     return shards
 
 
-def generate(out_dir: str | Path, episodes: int = 120, probe_episodes: int = 100, image_size: int = 64) -> dict:
+def generate(out_dir: str | Path, episodes: int = 120, probe_episodes: int = 100, image_size: int = 64,
+             varied_probe_episodes: int = 80) -> dict:
     """Writes the corpus and probe shards (kept when already there) and ``manifest.json``; returns the manifest."""
-    if episodes < 1 or probe_episodes < 1:
-        raise ValueError(f"episodes={episodes}, probe_episodes={probe_episodes}: expected >= 1 each")
+    if min(episodes, probe_episodes, varied_probe_episodes) < 1:
+        raise ValueError(f"episodes={episodes}, probe_episodes={probe_episodes}, varied_probe_episodes="
+                         f"{varied_probe_episodes}: expected >= 1 each")
     from vjepa_wam.io import write_json_atomic
     from vjepa_wam.sim.demo import DemoEnv
 
@@ -212,8 +239,14 @@ def generate(out_dir: str | Path, episodes: int = 120, probe_episodes: int = 100
         probe = _write_split(out, "probe", probe_episode, env, range(PROBE_SEED_OFFSET, PROBE_SEED_OFFSET + probe_episodes))
     finally:
         env.close()
+    env = DemoEnv(image_size=image_size, distractors=3)
+    try:
+        varied = _write_split(out, "probe_varied", lambda e, s: probe_episode(e, s, varied=True), env,
+                              range(PROBE_VARIED_SEED_OFFSET, PROBE_VARIED_SEED_OFFSET + varied_probe_episodes))
+    finally:
+        env.close()
     manifest = {"format": FORMAT, "image_size": image_size, "episode_steps": EPISODE_STEPS,
-                "frame_stride": FRAME_STRIDE, "probe_stride": PROBE_STRIDE, "corpus": corpus, "probe": probe,
+                "frame_stride": FRAME_STRIDE, "probe_stride": PROBE_STRIDE, "corpus": corpus, "probe": probe, "probe_varied": varied,
                 "seconds": round(time.monotonic() - start, 1), "date": time.strftime("%Y-%m-%d")}
     write_json_atomic(out / "manifest.json", manifest)
     return manifest
@@ -224,10 +257,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--episodes", type=int, default=120, help="randomized corpus episodes")
     parser.add_argument("--probe-episodes", type=int, default=100, help="labeled demo-task episodes for probes")
+    parser.add_argument("--varied-probe-episodes", type=int, default=80,
+                        help="labeled demo-task episodes with a randomized look")
     parser.add_argument("--image-size", type=int, default=64, help="square render side in pixels")
     args = parser.parse_args(argv)
-    manifest = generate(args.out, args.episodes, args.probe_episodes, args.image_size)
-    print(json.dumps({k: v for k, v in manifest.items() if k not in ("corpus", "probe")}))
+    manifest = generate(args.out, args.episodes, args.probe_episodes, args.image_size, args.varied_probe_episodes)
+    print(json.dumps({k: v for k, v in manifest.items() if k not in ("corpus", "probe", "probe_varied")}))
     return manifest
 
 

@@ -7,10 +7,12 @@
    ``max_steps`` reached) is not run again.  Then the trained encoder is exported to ``<out>/<base>/<name>.safetensors``
    (``<name>`` = ``<base>_sim``).
 3. Linear probes (``vjepa_wam.encoders.pretraining.probe``: each cube's cell, the gripper's position) of the export
-   and of its random twin (the base entry: the seeded init the training started from).
-4. With ``--ship``, an export whose probe beats its twin's (a higher cell accuracy and a lower gripper error) is
-   copied with its recipe into ``vjepa_wam/encoders/weights/``: the registry then lists ``<name>`` as
-   ``"pretrained": true`` (``vjepa_wam.encoders.pretrained``).
+   and of its random twin (the base entry: the seeded init the training started from), on both probe splits: the
+   task as it looks (``plain``) and with the corpus's randomized look (``varied``).
+4. With ``--ship``, an export whose probe beats its twin's on the varied split (a higher cell accuracy and a lower
+   gripper error: the plain split is nearly saturated by random features) is copied with its recipe into
+   ``vjepa_wam/encoders/weights/``: the registry then lists ``<name>`` as ``"pretrained": true``
+   (``vjepa_wam.encoders.pretrained``).
 
 Results go to ``benchmarks/results/encoder_pretraining.json`` (one row per encoder, rewritten after each).  Torch
 runs ``--threads`` intra-op threads (1 by default: on a shared 2-core machine two threads are slower).
@@ -38,6 +40,8 @@ from vjepa_wam.io import write_json_atomic
 CONFIGS = REPO / "configs" / "encoder_pretrain"
 RESULTS = REPO / "benchmarks" / "results" / "encoder_pretraining.json"
 SUFFIX = "_sim"
+PROBE_SPLITS = {"plain": "probe", "varied": "probe_varied"}  # name in the results -> corpus split
+SHIP_SPLIT = "varied"
 
 
 def recipes() -> dict[str, Path]:
@@ -87,9 +91,10 @@ def export(base: str, checkpoint: Path) -> tuple[Any, Path, str]:
     return encoder, path, save_weights(encoder, path)
 
 
-def beats(probe: dict[str, float], twin: dict[str, float]) -> bool:
-    """The shipping rule: a higher cell accuracy and a lower gripper error than the random twin."""
-    return probe["cell_accuracy"] > twin["cell_accuracy"] and probe["gripper_rmse_cm"] < twin["gripper_rmse_cm"]
+def beats(probe: dict[str, dict[str, float]], twin: dict[str, dict[str, float]]) -> bool:
+    """The shipping rule: on the varied probe split, a higher cell accuracy and a lower gripper error than the twin."""
+    mine, theirs = probe[SHIP_SPLIT], twin[SHIP_SPLIT]
+    return mine["cell_accuracy"] > theirs["cell_accuracy"] and mine["gripper_rmse_cm"] < theirs["gripper_rmse_cm"]
 
 
 def recipe_of(base: str, config: Path, checkpoint: Path, sha256: str, row: dict[str, Any], corpus: Path) -> dict:
@@ -105,17 +110,21 @@ def recipe_of(base: str, config: Path, checkpoint: Path, sha256: str, row: dict[
             "date": row["date"], "sha256": sha256}
 
 
-def pretrain_one(base: str, config: Path, args: argparse.Namespace, probe_episodes: list, log: list[dict]) -> dict:
+def probes(encoder: Any, splits: dict[str, list]) -> dict[str, dict[str, float]]:
+    from vjepa_wam.encoders.pretraining.probe import linear_probe
+
+    return {name: linear_probe(encoder, episodes) for name, episodes in splits.items()}
+
+
+def pretrain_one(base: str, config: Path, args: argparse.Namespace, probe_episodes: dict, log: list[dict]) -> dict:
     from vjepa_wam.encoders import build_encoder
     from vjepa_wam.encoders.pretrained import WEIGHTS_DIR
-    from vjepa_wam.encoders.pretraining.probe import linear_probe
 
     out = REPO / args.out
     checkpoint = train(base, config, out, args.minutes * 60, args.threads, log)
     encoder, weights, sha256 = export(base, checkpoint)
     row = {"encoder": base + SUFFIX, "base": base, **_state(checkpoint), "threads": args.threads,
-           "probe": linear_probe(encoder, probe_episodes), "random_twin_probe": linear_probe(build_encoder(base),
-                                                                                             probe_episodes),
+           "probe": probes(encoder, probe_episodes), "random_twin_probe": probes(build_encoder(base), probe_episodes),
            "date": time.strftime("%Y-%m-%d"), "weights_sha256": sha256}
     row["beats_random_twin"] = beats(row["probe"], row["random_twin_probe"])
     row["shipped"] = bool(args.ship and row["beats_random_twin"])
@@ -147,7 +156,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
              str(args.corpus_episodes)], log)
     from vjepa_wam.data.video_corpus import load_split
 
-    probe_episodes = load_split(corpus, "probe")
+    probe_episodes = {name: load_split(corpus, split) for name, split in PROBE_SPLITS.items()}
     results = REPO / args.results
     rows = {r["encoder"]: r for r in (json.loads(results.read_text())["rows"] if results.is_file() else [])}
     for base in args.encoders or list(available):
@@ -155,9 +164,10 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         rows[row["encoder"]] = row
         write_json_atomic(results, {"machine": "2-core CPU (shared)", "rows": sorted(rows.values(),
                                                                                      key=lambda r: r["encoder"])})
-        print(f"[encoder-pretrain] {row['encoder']}: probe {row['probe']['cell_accuracy']:.3f} cells, "
-              f"{row['probe']['gripper_rmse_cm']:.2f} cm; random twin {row['random_twin_probe']['cell_accuracy']:.3f}, "
-              f"{row['random_twin_probe']['gripper_rmse_cm']:.2f} cm; shipped {row['shipped']}", flush=True)
+        mine, twin = row["probe"][SHIP_SPLIT], row["random_twin_probe"][SHIP_SPLIT]
+        print(f"[encoder-pretrain] {row['encoder']} ({SHIP_SPLIT} probe): {mine['cell_accuracy']:.3f} cells, "
+              f"{mine['gripper_rmse_cm']:.2f} cm; random twin {twin['cell_accuracy']:.3f}, "
+              f"{twin['gripper_rmse_cm']:.2f} cm; shipped {row['shipped']}", flush=True)
     return list(rows.values())
 
 

@@ -6,7 +6,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 300                  # the schedules' length; TimeBudget caps the wall time
+  max_steps: 100000  # a bound only: TimeBudget ends the run, and the schedules follow its spent share
   log_every_n_steps: 25
   enable_progress_bar: false
   enable_checkpointing: false
@@ -14,10 +14,8 @@ trainer:
     class_path: lightning.pytorch.loggers.TensorBoardLogger
     init_args: {save_dir: results/pretrain/runs, name: wan2_2_vae_tiny, default_hp_metric: false}
   callbacks:
-    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
-      init_args: {logging_interval: step}
     - class_path: vjepa_wam.callbacks.TimeBudget
-      init_args: {seconds: 900, dirpath: results/pretrain/wan2_2_vae_tiny, every_n_steps: 100}  # last: the driver overrides it
+      init_args: {seconds: 900, dirpath: results/pretrain/wan2_2_vae_tiny, every_n_steps: 100}  # the driver sets seconds and dirpath
 model:
   class_path: vjepa_wam.modules.EncoderPretraining
   init_args:

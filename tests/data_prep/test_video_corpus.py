@@ -12,9 +12,10 @@ from vjepa_wam.sim.demo import CELL_Y, ROW_X, TARGETS
 
 
 def test_the_corpus_randomizes_scenes_and_motions_and_the_probe_split_is_the_task(tmp_path):
-    manifest = video_corpus.generate(tmp_path, episodes=2, probe_episodes=1)
+    manifest = video_corpus.generate(tmp_path, episodes=2, probe_episodes=1, varied_probe_episodes=1)
     assert [s["episodes"] for s in manifest["corpus"]] == [2] and [s["episodes"] for s in manifest["probe"]] == [1]
     corpus, probe = load_split(tmp_path, "corpus"), load_split(tmp_path, "probe")
+    (varied,) = load_split(tmp_path, "probe_varied")
     frames = video_corpus.EPISODE_STEPS // video_corpus.FRAME_STRIDE + 1
     for episode in corpus:
         meta = episode.meta
@@ -31,7 +32,9 @@ def test_the_corpus_randomizes_scenes_and_motions_and_the_probe_split_is_the_tas
     assert set(cells) == set(TARGETS) and all(0 <= c < len(CELL_Y) for c in cells.values())
     assert episode.frames_FHWC.shape[0] == len(episode.meta["eef"]) == video_corpus.PROBE_STEPS // 4 + 1
     assert episode.meta["seed"] == video_corpus.PROBE_SEED_OFFSET
+    assert varied.meta["seed"] == video_corpus.PROBE_VARIED_SEED_OFFSET and set(varied.meta["cells"]) == set(TARGETS)
+    assert np.abs(varied.frames_FHWC[0].astype(int) - episode.frames_FHWC[0]).mean() > 10  # another look
     stamps = {p.name: p.stat().st_mtime for p in tmp_path.glob("*.tar")}
-    again = video_corpus.generate(tmp_path, episodes=2, probe_episodes=1)  # resumes: finished shards kept
+    again = video_corpus.generate(tmp_path, episodes=2, probe_episodes=1, varied_probe_episodes=1)  # resumes
     assert {p.name: p.stat().st_mtime for p in tmp_path.glob("*.tar")} == stamps
     assert again["corpus"] == manifest["corpus"] and json.loads((tmp_path / "manifest.json").read_text())["probe"]

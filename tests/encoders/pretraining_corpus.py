@@ -39,10 +39,12 @@ def write_corpus(root: Path, episodes: int = 6, probe_episodes: int = 20, frames
 
     root.mkdir(parents=True, exist_ok=True)
     manifest: dict = {"format": "vjepa_wam.video_corpus/1", "image_size": SIDE, "date": "2026-12-18"}
-    for split, count, first, length in (("corpus", episodes, 5_000_000, frames), ("probe", probe_episodes, 6_000_000, 5)):
+    splits = (("corpus", episodes, 5_000_000, frames), ("probe", probe_episodes, 6_000_000, 5),
+              ("probe_varied", probe_episodes, 7_000_000, 5))
+    for split, count, first, length in splits:
         members = []
         for seed in range(first, first + count):
-            video, meta = frames_and_meta(seed, length, split == "probe")
+            video, meta = frames_and_meta(seed, length, split != "corpus")
             members += [(f"ep{seed}.frames.npy", npy_bytes(video)), (f"ep{seed}.meta.json", json_bytes(meta))]
         path = root / f"{split}-000000.tar"
         write_tar_atomic(path, members)

@@ -158,7 +158,8 @@ def test_the_stage_resumes_within_its_time_budget_and_the_driver_probes(corpus, 
     rows = encoder_pretrain.main(argv)
     row = rows[0]
     assert row["encoder"] == "vjepa2_1_tiny_p16_sim" and row["steps"] >= 1 and 6.0 <= row["train_seconds"] < 60
-    assert set(row["probe"]) >= {"cell_accuracy", "gripper_rmse_cm"} and not row["shipped"]
+    assert set(row["probe"]["varied"]) >= {"cell_accuracy", "gripper_rmse_cm"} and set(row["random_twin_probe"]) == {
+        "plain", "varied"} and row["shipped"] is False
     assert json.loads(results.read_text())["rows"][0]["weights_sha256"] == row["weights_sha256"]
     again = encoder_pretrain.main(argv)  # the budget is spent: nothing trains again
     assert again[0]["steps"] == row["steps"]

@@ -28,6 +28,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from vjepa_wam.data.shards import iter_records, load_manifest, npy_load, sha256_file
 
 CORPUS_FORMAT = "vjepa_wam.video_corpus/1"
+SPLITS = ("corpus", "probe", "probe_varied")
 MOVE_M, NEAR_M = 0.03, 0.08  # a displacement worth a word; the object the gripper ends over
 
 
@@ -40,14 +41,14 @@ class CorpusEpisode:
 
 
 def load_split(root: str | Path, split: str) -> list[CorpusEpisode]:
-    """Every episode of ``split`` ("corpus" or "probe"), each shard checked against the manifest's sha256."""
+    """Every episode of ``split`` (one of :data:`SPLITS`), each shard checked against the manifest's sha256."""
     root = Path(root)
     manifest = load_manifest(root)
     if manifest.get("format") != CORPUS_FORMAT:
         raise ValueError(f"{root}/manifest.json: format {manifest.get('format')!r}, expected {CORPUS_FORMAT!r} "
                          "(written by python -m data_prep.video_corpus)")
-    if split not in ("corpus", "probe"):
-        raise ValueError(f"corpus split {split!r}: expected 'corpus' or 'probe'")
+    if split not in SPLITS:
+        raise ValueError(f"corpus split {split!r}: expected one of {SPLITS}")
     episodes = []
     for shard in manifest[split]:
         path = root / shard["file"]

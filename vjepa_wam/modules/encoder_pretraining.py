@@ -2,10 +2,13 @@
 
 ``vjepa-wam fit --config configs/encoder_pretrain/<encoder>.yaml`` trains a tiny registry encoder by its family's
 objective (``vjepa_wam.encoders.pretraining``) on random clips of the corpus (``vjepa_wam.data.video_corpus``);
-``python -m vjepa_wam.encoder_pretrain`` drives all of them, exports the encoders and probes them.  The objective's
-schedules (EMA momentum, teacher temperature) follow ``global_step / trainer.max_steps``; AdamW with linear warm-up
-then cosine decay over ``trainer.max_steps`` (``vjepa_wam.modules.base.warmup_cosine``); a run is bounded in time
-by ``vjepa_wam.callbacks.TimeBudget``, which also checkpoints it for resuming.
+``python -m vjepa_wam.encoder_pretrain`` drives all of them, exports the encoders and probes them.
+
+A run is bounded in time by ``vjepa_wam.callbacks.TimeBudget`` (which also checkpoints it for resuming), and every
+schedule follows the share of the run done, ``progress``: the spent share of that budget (or of
+``trainer.max_steps``, whichever is larger), so a schedule ends with the budget however fast the machine is.  The
+objective's schedules (EMA momentum, teacher temperature) read it, and AdamW's learning rate is set from it before
+every step: linear warm-up over ``warmup_fraction``, then cosine decay (``vjepa_wam.modules.base.warmup_cosine``).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ class EncoderPretraining(L.LightningModule):
         lr: AdamW peak learning rate.
         weight_decay: AdamW weight decay.
         betas: AdamW betas.
-        warmup_fraction: share of ``trainer.max_steps`` in linear warm-up.
+        warmup_fraction: share of the run (``progress``) in linear warm-up.
     """
 
     stage = "encoder_pretraining"
@@ -43,24 +46,32 @@ class EncoderPretraining(L.LightningModule):
         self.objective = build_objective(objective, encoder, **(options or {}))
 
     def progress(self) -> float:
-        total = self.trainer.max_steps if self.trainer.max_steps and self.trainer.max_steps > 0 else 1
-        return min(1.0, self.global_step / total)
+        """The share of the run done: of the TimeBudget's seconds or of ``trainer.max_steps``, the larger."""
+        from vjepa_wam.callbacks.time_budget import TimeBudget
+
+        steps = self.global_step / self.trainer.max_steps if self.trainer.max_steps and self.trainer.max_steps > 0 else 0
+        budgets = [c for c in self.trainer.callbacks if isinstance(c, TimeBudget)]
+        spent = max((c.elapsed / c.seconds for c in budgets), default=0.0)
+        return min(1.0, max(steps, spent))
+
+    def on_train_batch_start(self, *args: Any) -> None:
+        scale = warmup_cosine(round(1000 * self.progress()), 1000, self.hparams.warmup_fraction)
+        for group in self.optimizers().optimizer.param_groups:
+            group["lr"] = self.hparams.lr * scale
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         losses = self.objective.loss(batch, self.progress())
         self.log_dict({f"train/{k}": v.detach() for k, v in losses.items()}, prog_bar=False)
+        self.log_dict({"train/lr": self.optimizers().optimizer.param_groups[0]["lr"], "train/progress": self.progress()})
         return losses["loss"]
 
     def on_train_batch_end(self, *args: Any) -> None:
         self.objective.after_step(self.progress())
 
-    def configure_optimizers(self) -> dict[str, Any]:
+    def configure_optimizers(self) -> torch.optim.Optimizer:
         params = [p for p in self.objective.parameters() if p.requires_grad]
         hp = self.hparams
-        optimizer = torch.optim.AdamW(params, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
-        total = max(1, self.trainer.max_steps)
-        schedule = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: warmup_cosine(step, total, hp.warmup_fraction))
-        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+        return torch.optim.AdamW(params, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint[CKPT_KEY] = {"stage": self.stage, "encoder": self.hparams.encoder, "objective": self.hparams.objective}
