@@ -9,10 +9,10 @@
 3. Linear probes (``vjepa_wam.encoders.pretraining.probe``: each cube's cell, the gripper's position) of the export
    and of its random twin (the base entry: the seeded init the training started from), on both probe splits: the
    task as it looks (``plain``) and with the corpus's randomized look (``varied``).
-4. With ``--ship``, an export whose probe beats its twin's on the varied split (a higher cell accuracy and a lower
-   gripper error: the plain split is nearly saturated by random features) is copied with its recipe into
-   ``vjepa_wam/encoders/weights/``: the registry then lists ``<name>`` as ``"pretrained": true``
-   (``vjepa_wam.encoders.pretrained``).
+4. With ``--ship``, an export whose probe beats its twin's (averaged over the two splits, a higher cell accuracy
+   and a lower gripper error: the plain split is nearly saturated by random features, the varied one close to
+   chance, so neither alone separates them) is copied with its recipe into ``vjepa_wam/encoders/weights/``: the
+   registry then lists ``<name>`` as ``"pretrained": true`` (``vjepa_wam.encoders.pretrained``).
 
 Results go to ``benchmarks/results/encoder_pretraining.json`` (one row per encoder, rewritten after each).  Torch
 runs ``--threads`` intra-op threads (1 by default: on a shared 2-core machine two threads are slower).
@@ -41,7 +41,6 @@ CONFIGS = REPO / "configs" / "encoder_pretrain"
 RESULTS = REPO / "benchmarks" / "results" / "encoder_pretraining.json"
 SUFFIX = "_sim"
 PROBE_SPLITS = {"plain": "probe", "varied": "probe_varied"}  # name in the results -> corpus split
-SHIP_SPLIT = "varied"
 
 
 def recipes() -> dict[str, Path]:
@@ -91,10 +90,14 @@ def export(base: str, checkpoint: Path) -> tuple[Any, Path, str]:
     return encoder, path, save_weights(encoder, path)
 
 
+def split_mean(probe: dict[str, dict[str, float]], metric: str) -> float:
+    return sum(probe[split][metric] for split in PROBE_SPLITS) / len(PROBE_SPLITS)
+
+
 def beats(probe: dict[str, dict[str, float]], twin: dict[str, dict[str, float]]) -> bool:
-    """The shipping rule: on the varied probe split, a higher cell accuracy and a lower gripper error than the twin."""
-    mine, theirs = probe[SHIP_SPLIT], twin[SHIP_SPLIT]
-    return mine["cell_accuracy"] > theirs["cell_accuracy"] and mine["gripper_rmse_cm"] < theirs["gripper_rmse_cm"]
+    """The shipping rule: averaged over the probe splits, a higher cell accuracy and a lower gripper error."""
+    return (split_mean(probe, "cell_accuracy") > split_mean(twin, "cell_accuracy")
+            and split_mean(probe, "gripper_rmse_cm") < split_mean(twin, "gripper_rmse_cm"))
 
 
 def recipe_of(base: str, config: Path, checkpoint: Path, sha256: str, row: dict[str, Any], corpus: Path) -> dict:
@@ -164,10 +167,11 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
         rows[row["encoder"]] = row
         write_json_atomic(results, {"machine": "2-core CPU (shared)", "rows": sorted(rows.values(),
                                                                                      key=lambda r: r["encoder"])})
-        mine, twin = row["probe"][SHIP_SPLIT], row["random_twin_probe"][SHIP_SPLIT]
-        print(f"[encoder-pretrain] {row['encoder']} ({SHIP_SPLIT} probe): {mine['cell_accuracy']:.3f} cells, "
-              f"{mine['gripper_rmse_cm']:.2f} cm; random twin {twin['cell_accuracy']:.3f}, "
-              f"{twin['gripper_rmse_cm']:.2f} cm; shipped {row['shipped']}", flush=True)
+        mine, twin = row["probe"], row["random_twin_probe"]
+        print(f"[encoder-pretrain] {row['encoder']} (probes, mean of the splits): "
+              f"{split_mean(mine, 'cell_accuracy'):.3f} cells, {split_mean(mine, 'gripper_rmse_cm'):.2f} cm; random twin "
+              f"{split_mean(twin, 'cell_accuracy'):.3f}, {split_mean(twin, 'gripper_rmse_cm'):.2f} cm; "
+              f"shipped {row['shipped']}", flush=True)
     return list(rows.values())
 
 

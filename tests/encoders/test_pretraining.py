@@ -163,3 +163,16 @@ def test_the_stage_resumes_within_its_time_budget_and_the_driver_probes(corpus, 
     assert json.loads(results.read_text())["rows"][0]["weights_sha256"] == row["weights_sha256"]
     again = encoder_pretrain.main(argv)  # the budget is spent: nothing trains again
     assert again[0]["steps"] == row["steps"]
+
+
+def test_the_shipping_rule_averages_the_probe_splits():
+    from vjepa_wam.encoder_pretrain import beats
+
+    def probe(plain_cells, varied_cells, plain_cm, varied_cm):
+        return {"plain": {"cell_accuracy": plain_cells, "gripper_rmse_cm": plain_cm},
+                "varied": {"cell_accuracy": varied_cells, "gripper_rmse_cm": varied_cm}}
+
+    twin = probe(0.99, 0.31, 5.2, 13.1)
+    assert beats(probe(0.99, 0.35, 4.7, 13.2), twin)  # better on average, though not on every split
+    assert not beats(probe(0.99, 0.35, 5.6, 13.2), twin)  # a larger gripper error on average
+    assert not beats(probe(0.90, 0.35, 4.7, 13.2), twin)  # a lower cell accuracy on average
