@@ -146,7 +146,7 @@ def test_the_linear_probe_reads_labels_the_frames_carry(corpus):
     assert linear_probe(encoder, episodes)["cell_accuracy_red"] < 0.7  # labels no longer in the pixels
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_the_stage_resumes_within_its_time_budget_and_the_driver_probes(corpus, tmp_path):
     from vjepa_wam import encoder_pretrain
 

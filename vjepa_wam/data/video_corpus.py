@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from vjepa_wam.data.shards import iter_records, load_manifest, npy_load, sha256_file
+from vjepa_wam.data.shards import iter_records, npy_load, sha256_file
 
 CORPUS_FORMAT = "vjepa_wam.video_corpus/1"
 SPLITS = ("corpus", "probe", "probe_varied")
@@ -43,8 +43,11 @@ class CorpusEpisode:
 def load_split(root: str | Path, split: str) -> list[CorpusEpisode]:
     """Every episode of ``split`` (one of :data:`SPLITS`), each shard checked against the manifest's sha256."""
     root = Path(root)
-    manifest = load_manifest(root)
-    if manifest.get("format") != CORPUS_FORMAT:
+    path = root / "manifest.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: write it with python -m data_prep.video_corpus --out {root}")
+    manifest = json.loads(path.read_text())
+    if not isinstance(manifest, dict) or manifest.get("format") != CORPUS_FORMAT:
         raise ValueError(
             f"{root}/manifest.json: format {manifest.get('format')!r}, expected {CORPUS_FORMAT!r} "
             "(written by python -m data_prep.video_corpus)"
