@@ -101,6 +101,7 @@ class FramesDataModule(L.LightningDataModule):
         return DataLoader(TensorDataset(torch.randn(2, 2)), batch_size=2)
 
 
+@pytest.mark.integration
 def test_lost_episodes_are_logged_apart_and_other_render_sizes_warned_about(tmp_path):
     module = TinyModule()
     module.rollout_policy = lambda noise_seed=0: CrashingDescendPolicy()
@@ -119,6 +120,7 @@ def test_lost_episodes_are_logged_apart_and_other_render_sizes_warned_about(tmp_
     assert "rollout/demo/red/success" not in events.Tags()["scalars"]  # its only episode was lost: no outcome
 
 
+@pytest.mark.integration
 def test_a_shift_suite_reports_each_category_next_to_the_unshifted_rate(tmp_path):
     loader = DataLoader(TensorDataset(torch.randn(2, 2)), batch_size=2)
     callback = RolloutEvaluation(suite="demo_shift", env_kwargs={"max_steps": 8}, episodes_per_task=1, num_workers=1,

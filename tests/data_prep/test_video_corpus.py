@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 import json
 
 import numpy as np
@@ -11,6 +13,7 @@ from vjepa_wam.data.video_corpus import caption, load_split
 from vjepa_wam.sim.demo import CELL_Y, ROW_X, TARGETS
 
 
+@pytest.mark.integration
 def test_the_corpus_randomizes_scenes_and_motions_and_the_probe_split_is_the_task(tmp_path):
     manifest = video_corpus.generate(tmp_path, episodes=2, probe_episodes=1, varied_probe_episodes=1)
     assert [s["episodes"] for s in manifest["corpus"]] == [2] and [s["episodes"] for s in manifest["probe"]] == [1]

@@ -37,6 +37,7 @@ print(frames.hexdigest(), states.hexdigest())
 SEED = EVAL_SEED_OFFSET + 5  # a green-target scene
 
 
+@pytest.mark.integration
 def test_unshifted_episodes_are_bit_identical_to_the_task_as_recorded():
     """A fresh process (a fresh simulator: its first episodes do not depend on earlier ones) reproduces the frames
     and states recorded before shifts existed, bit for bit."""
@@ -134,6 +135,7 @@ def test_the_layout_shift_moves_the_cubes_and_adds_distractors(reference):
     assert gaps.min() > DISTRACTOR_CLEARANCE_M - 0.01 and np.abs(boxes[:, 2] - shifted["cubes"]["red"][2]).max() < 0.01
 
 
+@pytest.mark.integration
 def test_seeded_levels_are_reproducible_and_another_seed_draws_anew():
     first = observe({"category": "texture", "level": 2, "seed": 0})
     again = observe({"category": "texture", "level": 2, "seed": 0})
