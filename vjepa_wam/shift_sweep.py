@@ -1,4 +1,4 @@
-"""The encoder comparison of paper Sec. 4.3 on a CPU: matched demo runs per encoder and seed, in distribution and
+"""The encoder comparison of paper Sec. 5.3 on a CPU: matched demo runs per encoder and seed, in distribution and
 under every shift category, with 95% intervals (``make encoder-sweep``; ``SCALE=quick`` for one short seed).
 
 Every (encoder, seed) run is the demo recipe (``configs/demo.yaml``: same demonstrations, steps, optimizer) with only
@@ -141,7 +141,7 @@ def _fmt(cell: Mapping[str, Any] | None) -> str:
 
 
 def markdown(result: Mapping[str, Any]) -> str:
-    """Table Q2's layout: in distribution, each shift category, pooled; success % [95% interval]."""
+    """Table 4's layout: in distribution, each shift category, pooled; success % [95% interval]."""
     head = ["encoder", "family", "seeds", "in distribution", *CATEGORIES, "pooled shift"]
     title = (
         f"Encoder sweep ({result['scale']}, {'complete' if result['complete'] else 'partial'}; "
