@@ -160,6 +160,7 @@ def test_latents_of_another_width_are_refused_by_their_recorded_shape(refused, r
             r"'vjepa2_1_tiny' .* gives \[128, 64\]: rebuild the cache", JOINT, root, tmp_path / "runs", *PLAIN_DATA)
 
 
+@pytest.mark.integration
 def test_outside_the_cli_the_module_compares_what_the_links_would_set(tiny_root):
     import lightning as L
 
