@@ -51,7 +51,7 @@ encoder-pretrain: $(STAMP)
 # The pretrained encoders, 3 seeds, in distribution and under the 7 shift categories (hours; SCALE=quick: 1 seed,
 # shorter; SCALE=demo: the single-seed sweep of the random tiny encoders).
 encoder-sweep: $(STAMP)
-	$(PY) -m vjepa_wam.sweep encoders --scale $(or $(SCALE),cpu) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
+	$(PY) -m vjepa_wam.sweep encoders --scale $(or $(SCALE),cpu) --workers $(or $(WORKERS),1) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
 
 ablations: $(STAMP)
 	$(PY) -m vjepa_wam.sweep ablations --scale $(or $(SCALE),demo)

@@ -99,3 +99,30 @@ def test_encoder_sweep_writes_both_tables_and_resumes(demo_data, tmp_path):
 def test_tiny_encoder_list_has_one_entry_per_family():
     names = sweep.tiny_encoders()
     assert "vjepa2_1_tiny" in names and "dinov2_tiny" in names and len(names) >= 7
+
+
+def test_an_interrupted_fit_is_resumed_not_taken_as_trained(tmp_path, monkeypatch):
+    ckpt = tmp_path / "runs" / "demo" / "version_0" / "checkpoints" / "last.ckpt"
+    ckpt.parent.mkdir(parents=True)
+    ckpt.write_bytes(b"")
+    steps, commands = {ckpt: 330}, []  # an epoch-end checkpoint of a fit killed before its 2,200 steps
+
+    def fake_run(cmd, log):
+        commands.append(cmd)
+        if cmd[1] == "fit":
+            steps[ckpt] = 2200
+        else:
+            rollouts = tmp_path / "runs" / "demo" / "version_0" / "rollouts" / "0"
+            rollouts.mkdir(parents=True, exist_ok=True)
+            (rollouts / "episodes.jsonl").write_text(json.dumps({"episode": 0, "success": True}) + "\n")
+
+    monkeypatch.setattr(demo, "run", fake_run)
+    monkeypatch.setattr(demo, "_checkpoint_step", lambda path: steps[path])
+    monkeypatch.setattr("vjepa_wam.sim.evaluate.read_results",
+                        lambda path: [json.loads(x) for x in path.read_text().splitlines()])
+    demo.train_and_evaluate(tmp_path / "data", tmp_path, [], max_steps=2200)
+    fit, validate = commands
+    assert fit[1] == "fit" and fit[fit.index("--ckpt_path") + 1] == str(ckpt) and validate[1] == "validate"
+    commands.clear()
+    demo.train_and_evaluate(tmp_path / "data", tmp_path, [], max_steps=2200)
+    assert [c[1] for c in commands] == ["validate"]  # a finished fit is not run again

@@ -73,3 +73,43 @@ def test_the_sweep_resumes_and_a_partial_result_says_so(tmp_path):
     assert done["complete"] and json.loads(results.read_text()) == done
     table = results.with_suffix(".md").read_text().splitlines()
     assert table[2].split(" | ")[3] == "in distribution" and len(table) == 4 + 2
+
+
+def test_workers_sharing_a_sweep_run_each_seed_once(tmp_path):
+    import threading
+    import time
+
+    calls = []
+
+    def run_one(encoder, seed, plan, run_dir):
+        calls.append((encoder, seed))
+        time.sleep(0.05)
+        return fake_records(0.6, 0.3, seed)
+
+    results = tmp_path / "sweep.json"
+    args = (["a", "b", "c"], "cpu", tmp_path / "runs", results, run_one, {"a": "fa", "b": "fb", "c": "fc"})
+    workers = [threading.Thread(target=shift_sweep.sweep, args=args) for _ in range(2)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join()
+    assert sorted(calls) == sorted((e, s) for e in "abc" for s in (7, 8, 9))  # every run once, none twice
+    final = json.loads(results.read_text())
+    assert final["complete"] and [r["seeds"] for r in final["rows"]] == [[7, 8, 9]] * 3
+
+
+def test_a_claim_is_released_when_its_holder_dies(tmp_path):
+    import subprocess
+    import sys
+
+    claim = tmp_path / "claim"
+    holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a'); "
+                               "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)", str(claim)],
+                              stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with shift_sweep.claimed(claim) as mine:
+        assert not mine  # held by the other process
+    holder.kill()
+    holder.wait()
+    with shift_sweep.claimed(claim) as mine:
+        assert mine

@@ -114,7 +114,7 @@ def _encoders(argv: list[str]) -> None:
     for r in rows:
         print(f"{r['name']:<22}{r['family']:<14}{r['params'] / 1e6:>11.1f}M{r['dim']:>6}  "
               f"{r['grid'][0]}x{r['grid'][1]:<4} {str(r['frames_per_tubelet']):<7} "
-              f"{'pretrained here: ' + r['description'] if r['pretrained'] else r['weight_format']}")
+              f"{'pretrained: ' + r['description'] if r['pretrained'] else r['weight_format']}")
 
 
 def _deploy(command: str, argv: list[str]) -> None:

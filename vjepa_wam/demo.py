@@ -30,6 +30,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import yaml
+
 from vjepa_wam.io import write_json_atomic
 
 REPO = Path(__file__).resolve().parents[1]
@@ -112,9 +114,10 @@ def train_and_evaluate(data_root: Path, out: Path, log: list[dict], overrides: S
         common += [f"--trainer.callbacks.episodes_per_task={eval_episodes}"]
     evaluate = [f"--trainer.callbacks.suite={suite}"] if suite else []
     ckpt = _last_checkpoint(runs)
-    if ckpt is None:
+    target = max_steps if max_steps is not None else yaml.safe_load(DEMO_CONFIG.read_text())["trainer"]["max_steps"]
+    if ckpt is None or _checkpoint_step(ckpt) < target:  # none yet, or an interrupted fit's epoch-end checkpoint
         extra = [] if max_steps is None else ["--trainer.max_steps", str(max_steps)]
-        run([cli, "fit", *common, *extra], log)
+        run([cli, "fit", *common, *extra, *([] if ckpt is None else ["--ckpt_path", str(ckpt)])], log)
         ckpt = _last_checkpoint(runs)
     if ckpt is None:
         raise FileNotFoundError(f"training wrote no checkpoint under {runs}")
@@ -125,6 +128,12 @@ def train_and_evaluate(data_root: Path, out: Path, log: list[dict], overrides: S
     from vjepa_wam.sim.evaluate import read_results
 
     return {"records": read_results(results[-1]), "directory": str(results[-1].parent)}
+
+
+def _checkpoint_step(ckpt: Path) -> int:
+    import torch
+
+    return int(torch.load(ckpt, map_location="cpu", weights_only=False)["global_step"])
 
 
 def _last_checkpoint(runs: Path) -> Path | None:

@@ -20,9 +20,14 @@ Scales: ``cpu`` (seeds 7, 8, 9; 2,200 steps; 4 episodes per instruction and leve
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
+import subprocess
+import sys
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -164,13 +169,44 @@ def markdown(result: Mapping[str, Any]) -> str:
 RunFn = Callable[[str, int, Scale, Path], list[dict]]
 
 
+@contextmanager
+def claimed(path: Path, wait: bool = False) -> Iterator[bool]:
+    """An exclusive ``flock`` on ``path`` (created): yields whether it was taken.  The kernel drops it when the holder
+    dies, so a killed worker never leaves a stale claim behind."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            yield False
+            return
+        try:
+            yield True
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def finished_runs(encoders: Sequence[str], seeds: Sequence[int], out: Path) -> dict[str, dict[int, list[dict]]]:
+    """The episode records of every finished (encoder, seed) under ``out``."""
+    runs: dict[str, dict[int, list[dict]]] = {e: {} for e in encoders}
+    for encoder in encoders:
+        for seed in seeds:
+            done = out / encoder / f"seed_{seed}" / "records.jsonl"
+            if done.is_file():
+                runs[encoder][seed] = [json.loads(line) for line in done.read_text().splitlines() if line.strip()]
+    return runs
+
+
 def sweep(
     encoders: Sequence[str], scale: str, out: Path, results: Path, run_one: RunFn, families: Mapping[str, str]
 ) -> dict[str, Any]:
     """Runs every missing (encoder, seed) with ``run_one`` (which returns its episode records), rewriting ``results``
-    (+ ``.md``) after each."""
+    (+ ``.md``) from every finished run on disk after each.
+
+    Several workers may share one ``out`` (``--workers``): each run is claimed with a ``flock`` on its folder's
+    ``claim`` file, a worker passes over runs another one holds, and only the worker that finishes last reports the
+    sweep complete."""
     plan = SCALES[scale]
-    runs: dict[str, dict[int, list[dict]]] = {e: {} for e in encoders}
     meta = {
         "date": time.strftime("%Y-%m-%d"),
         "machine": "2-core CPU (shared)",
@@ -178,19 +214,27 @@ def sweep(
         "episodes_per_instruction_and_level": plan.episodes,
         "seeds_planned": list(plan.seeds),
     }
-    result: dict[str, Any] = {}
-    for seed in plan.seeds:  # seed-major: a partial sweep has every encoder at the same seeds
-        for encoder in encoders:
-            done = out / encoder / f"seed_{seed}" / "records.jsonl"
-            if not done.is_file():
-                done.parent.mkdir(parents=True, exist_ok=True)
-                records = run_one(encoder, seed, plan, done.parent)
-                write_text_atomic(done, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
-            runs[encoder][seed] = [json.loads(line) for line in done.read_text().splitlines() if line.strip()]
-            result = sweep_json(runs, families, scale, plan.seeds, meta)
+
+    def report() -> dict[str, Any]:
+        with claimed(results.with_name(results.name + ".lock"), wait=True):
+            result = sweep_json(finished_runs(encoders, plan.seeds, out), families, scale, plan.seeds, meta)
             write_json_atomic(results, result)
             write_text_atomic(results.with_suffix(".md"), markdown(result))
-    return result
+        return result
+
+    for seed in plan.seeds:  # seed-major: a partial sweep has every encoder at the same seeds
+        for encoder in encoders:
+            run_dir = out / encoder / f"seed_{seed}"
+            done = run_dir / "records.jsonl"
+            if done.is_file():
+                continue
+            with claimed(run_dir / "claim") as mine:
+                if not mine or done.is_file():  # another worker runs it (or has just finished it)
+                    continue
+                records = run_one(encoder, seed, plan, run_dir)
+                write_text_atomic(done, "".join(json.dumps(r, sort_keys=True) + "\n" for r in records))
+            report()
+    return report()
 
 
 def demo_run(encoder: str, seed: int, plan: Scale, run_dir: Path, data_root: Path) -> list[dict]:
@@ -198,7 +242,8 @@ def demo_run(encoder: str, seed: int, plan: Scale, run_dir: Path, data_root: Pat
     from vjepa_wam.demo import EPISODES, prepare_data, train_and_evaluate
 
     log: list[dict] = []
-    prepare_data(data_root, data_root.parent / "raw", EPISODES, log, encoder=encoder)
+    with claimed(data_root.parent / ".prepare.lock", wait=True):  # one worker at a time writes the shared data
+        prepare_data(data_root, data_root.parent / "raw", EPISODES, log, encoder=encoder)
     overrides = [
         "--model.init_args.encoder",
         encoder,
@@ -219,6 +264,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     from vjepa_wam.demo import REPO
     from vjepa_wam.encoders import describe_encoders, encoder_entry
 
+    if args.workers < 1:
+        raise ValueError(f"--workers {args.workers}: give 1 or more sweep processes")
     encoders = args.encoders or [r["name"] for r in describe_encoders() if r["pretrained"]]
     if not encoders:
         raise ValueError(
@@ -229,6 +276,8 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
     results = REPO / (
         args.results or f"benchmarks/results/encoder_sweep_{'cpu' if args.scale == 'cpu' else 'quick'}.json"
     )
+    if args.workers > 1:
+        run_workers(args, encoders)
     return sweep(
         encoders,
         args.scale,
@@ -237,3 +286,20 @@ def main(args: argparse.Namespace) -> dict[str, Any]:
         lambda e, s, p, d: demo_run(e, s, p, d, data_root),
         families,
     )
+
+
+def run_workers(args: argparse.Namespace, encoders: Sequence[str]) -> None:
+    """``--workers N``: N sweep processes on one run folder, each with its share of the CPU cores as torch and Mesa
+    threads; returns when all have stopped (the caller then reports, or runs what a failed worker left)."""
+    threads = str(max(1, (os.cpu_count() or 1) // args.workers))
+    env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "LP_NUM_THREADS": threads}
+    cmd = [sys.executable, "-m", "vjepa_wam.sweep", "encoders", "--scale", args.scale, "--encoders", *encoders,
+           "--out", args.out, "--data", args.data, "--workers", "1"]
+    cmd += ["--results", args.results] if args.results else []
+    workers = []
+    for _ in range(args.workers):
+        workers.append(subprocess.Popen(cmd, env=env))
+        time.sleep(1)  # the first claims its run before the next starts
+    failed = [i for i, w in enumerate(workers) if w.wait() != 0]
+    if failed:
+        print(f"[encoder-sweep] workers {failed} stopped with an error; their runs are retried here", flush=True)

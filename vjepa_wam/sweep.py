@@ -186,6 +186,8 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     ap.add_argument("--max-steps", type=int, default=300, help="training steps per run (demo scale)")
     ap.add_argument("--eval-episodes", type=int, default=5, help="rollouts per instruction (demo scale)")
     ap.add_argument("--results", default=None, help="cpu/quick scale: the JSON (default benchmarks/results/...)")
+    ap.add_argument("--workers", type=int, default=1,
+                    help="cpu/quick scale: sweep processes sharing the runs (each with cores / workers threads)")
     args = ap.parse_args(argv)
     return sweep_encoders(args) if args.kind == "encoders" else sweep_ablations(args)
 

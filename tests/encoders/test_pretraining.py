@@ -176,3 +176,30 @@ def test_the_shipping_rule_averages_the_probe_splits():
     assert beats(probe(0.99, 0.35, 4.7, 13.2), twin)  # better on average, though not on every split
     assert not beats(probe(0.99, 0.35, 5.6, 13.2), twin)  # a larger gripper error on average
     assert not beats(probe(0.90, 0.35, 4.7, 13.2), twin)  # a lower cell accuracy on average
+
+
+SHIPPED = sorted(p.stem for p in __import__("vjepa_wam.encoders.pretrained", fromlist=["WEIGHTS_DIR"]).WEIGHTS_DIR.glob(
+    "*.json"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_encoder_loads_checked_and_differs_from_its_twin(name):
+    from vjepa_wam.encoders import encoder_entry
+    from vjepa_wam.encoders.pretrained import WEIGHTS_DIR, read_recipe
+
+    recipe = read_recipe(WEIGHTS_DIR / f"{name}.json")
+    entry, base = encoder_entry(name), encoder_entry(recipe["base"])
+    assert entry.pretrained and not base.pretrained and entry.family == base.family and entry.contract == base.contract
+    assert recipe["probe"] and recipe["random_twin_probe"] and recipe["steps"] > 0
+    trained, twin = build_encoder(name), build_encoder(recipe["base"])
+    clip = torch.randint(0, 256, (1, 1, 2, 3, 64, 64), dtype=torch.uint8)
+    assert not torch.allclose(trained.encode_context(clip), twin.encode_context(clip))
+
+
+def test_the_dino_image_token_depends_on_the_image_at_the_registry_init():
+    objective = build_objective("dino", "dinov2_tiny")
+    frames = torch.rand(8, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        tokens = objective.tokens(objective.teacher, objective._normalize(frames))
+    # the CLS token alone is nearly the same for every image (a uniform teacher after centring); CLS + mean patch is not
+    assert float(tokens[:, 0].std(0).mean()) < 1e-3 < float(objective.image_token(tokens).std(0).mean())

@@ -92,7 +92,9 @@ def read_recipe(path: Path) -> dict:
 
 def register_recipe(recipe: Mapping, weights: Path) -> EncoderEntry:
     base = encoder_entry(recipe["base"])
-    description = f"{base.name} pretrained here ({recipe['objective']} objective, {recipe.get('date', '?')})"
+    description = (
+        f"{base.name} trained on the simulator corpus ({recipe['objective']} objective, {recipe.get('date', '?')})"
+    )
     return register_encoder(
         EncoderEntry(
             recipe["name"],

@@ -5,10 +5,11 @@ Each clip gives one frame (the later of its first pair: what the image encoder s
 ``local_size`` px), each flipped and colour-jittered.  The teacher (an EMA of the student, with its own heads) sees
 the global crops; the student sees all of them, with a share of its global crops' patches replaced by a mask token.
 
-* DINO loss: cross-entropy between the teacher's centred, sharpened prototype distribution of each global crop's CLS
-  token (temperature warming from ``teacher_temp[0]`` to ``[1]``) and the student's of every other crop;
+* DINO loss: cross-entropy between the teacher's centred, sharpened prototype distribution of each global crop's
+  image token (CLS plus the mean patch token: :meth:`DINOObjective.image_token`; temperature warming from
+  ``teacher_temp[0]`` to ``[1]``) and the student's of every other crop;
 * iBOT loss: the same between patch tokens, at the student's masked positions (its own heads);
-* KoLeo: spreads the student's normalized CLS features of each global crop set (weight ``koleo_weight``);
+* KoLeo: spreads the student's normalized image tokens of each global crop set (weight ``koleo_weight``);
 * DINOv3's Gram anchoring (``gram_weight`` > 0): from ``gram_start`` of training on, the Gram matrix of the
   student's normalized patch features is pulled towards that of a frozen copy of the teacher taken then.
 
@@ -183,6 +184,13 @@ class DINOObjective(PretrainObjective):
             x = blk(x, rope=rope)
         return backbone.norm(x)
 
+    def image_token(self, tokens_NLC: torch.Tensor) -> torch.Tensor:
+        """The image-level feature of the DINO loss and KoLeo: the CLS token plus the mean patch token.  With the
+        registry's init (timm's CLS token at std 1e-6, two blocks) the CLS output alone hardly depends on the image
+        (std 1e-5 across a batch): the teacher's distribution is then the same for every image, centring makes it
+        uniform and the DINO loss stays at log K."""
+        return tokens_NLC[:, 0] + tokens_NLC[:, self.contract.prefix_tokens:].mean(dim=1)
+
     def _normalize(self, images_NCHW: torch.Tensor) -> torch.Tensor:
         mean = torch.tensor(self.contract.mean).view(1, 3, 1, 1)
         std = torch.tensor(self.contract.std).view(1, 3, 1, 1)
@@ -217,12 +225,14 @@ class DINOObjective(PretrainObjective):
         temp = self.teacher_temp[0] + (self.teacher_temp[1] - self.teacher_temp[0]) * warm
         with torch.no_grad():
             teacher = self.tokens(self.teacher, globals_)
-            t_cls = self._teacher_probs(self.teacher_heads["dino"](teacher[:, 0]), 0, temp).unflatten(0, (2, n))
+            t_img = self.teacher_heads["dino"](self.image_token(teacher))
+            t_cls = self._teacher_probs(t_img, 0, temp).unflatten(0, (2, n))
             t_patch = self._teacher_probs(self.teacher_heads["ibot"](teacher[:, prefix:]), 1, temp)
         masks = self._masks(2 * n, self.contract.grid)
         student = self.tokens(self.student, globals_, masks)
         student_local = self.tokens(self.student, locals_)
-        s_cls = torch.cat([student[:, 0], student_local[:, 0]]).unflatten(0, (-1, n))  # (2 + locals, n, C)
+        # (2 + locals, n, C)
+        s_cls = torch.cat([self.image_token(student), self.image_token(student_local)]).unflatten(0, (-1, n))
         s_logp = F.log_softmax(self.heads["dino"](s_cls) / self.student_temp, dim=-1)
         pairs = [(-t_cls[i] * s_logp[v]).sum(-1).mean() for i in range(2) for v in range(len(s_logp)) if v != i]
         losses = {"loss_dino": torch.stack(pairs).mean()}
