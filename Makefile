@@ -22,12 +22,14 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q --no-deps opencv-python-headless==5.1.0.95
 	touch $(STAMP)
 
-# The whole suite after the linter (CI: .ci/run); test-fast is the unit tier (no integration tests).
+# The whole suite after the linter (CI: .ci/run); test-fast is the unit tier (no integration tests). Both run in
+# TEST_WORKERS pytest-xdist processes, a test file per process at a time (its module and session fixtures built once).
+TEST_WORKERS ?= 2
 test: lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not integration"
+	$(PY) -m pytest -m "not integration" -n $(TEST_WORKERS) --dist loadfile
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
