@@ -215,12 +215,11 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
 
 def report(args: argparse.Namespace, ckpt: Path, protocol: dict, timing: dict) -> dict:
-    from vjepa_wam.sim import make_env
-    from vjepa_wam.sim.evaluate import read_results
+    from vjepa_wam.sim.evaluate import env_spec
+    from vjepa_wam.sim.results import read_results
 
-    env = make_env(protocol["suite"], **(protocol.get("env_kwargs") or {}))
-    exec_steps, fps = env.spec.exec_steps, env.spec.fps
-    env.close()
+    spec = env_spec(protocol["suite"], protocol.get("env_kwargs"), args.out / "workers" / "spec.log")
+    exec_steps, fps = spec.exec_steps, spec.fps
     records = read_results(args.out / "episodes.jsonl")
     rows = [row(records, mode, delay, args.seeds, exec_steps, fps, args.delays[0] if mode in WAITING_MODES else delay,
                 timing.get("policy", {})) for mode in args.modes for delay in args.delays]
