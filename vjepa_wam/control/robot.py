@@ -99,6 +99,7 @@ class RobotLoop:
                 for _ in range(2):  # a chunk taking over may let the next request go out at the same step
                     if pending is not None and self._takes_over(executor, pending, step, stats):
                         requested_at = executor.in_flight_since
+                        assert requested_at is not None
                         executor.receive(pending.result(), step)
                         stats.delays.append(step - requested_at)
                         pending = None
@@ -109,9 +110,9 @@ class RobotLoop:
                 self.send(action_A)
                 sent.append(action_A)
                 next_tick += period
-                late = next_tick - self.clock()
-                if late > 0:
-                    self.sleep(late)
+                slack = next_tick - self.clock()
+                if slack > 0:
+                    self.sleep(slack)
                 else:
                     stats.overruns += 1
                     next_tick = self.clock()
