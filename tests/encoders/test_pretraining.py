@@ -203,3 +203,13 @@ def test_the_dino_image_token_depends_on_the_image_at_the_registry_init():
         tokens = objective.tokens(objective.teacher, objective._normalize(frames))
     # the CLS token alone is nearly the same for every image (a uniform teacher after centring); CLS + mean patch is not
     assert float(tokens[:, 0].std(0).mean()) < 1e-3 < float(objective.image_token(tokens).std(0).mean())
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_a_shipped_encoder_is_identified_by_its_file_s_sha256(name):
+    from vjepa_wam.encoders.pretrained import WEIGHTS_DIR, read_recipe
+    from vjepa_wam.encoders.registry import weights_identity
+
+    recipe = read_recipe(WEIGHTS_DIR / f"{name}.json")
+    assert weights_identity(name, None) == recipe["sha256"] == build_encoder(name).identity()["weights_sha256"]
+    assert weights_identity(recipe["base"], None) is None  # the random twin: the seeded init

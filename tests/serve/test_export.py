@@ -64,3 +64,13 @@ def test_a_failed_export_leaves_the_folder_as_it_was(tiny_layout_checkpoint, tmp
     with pytest.raises(FileNotFoundError, match="missing.json"):
         export(tiny_layout_checkpoint, good, eval_json=tmp_path / "missing.json")
     assert {p.name: p.read_bytes() for p in good.iterdir()} == before
+
+
+def test_encoder_weights_that_changed_since_training_are_refused(tiny_layout_checkpoint, tmp_path):
+    out = export(tiny_layout_checkpoint, tmp_path / "exported")
+    config = json.loads((out / "config.json").read_text())
+    assert config["encoder_weights_sha256"] is None  # the tiny encoder's seeded init
+    (out / "config.json").write_text(json.dumps({**config, "encoder_weights_sha256": "0" * 64}))
+    with pytest.raises(ValueError, match=r"'vjepa2_1_tiny': its seeded init \(no weights\) now has sha256 None, "
+                                         r"the policy was trained with 0{64}: its latents would differ"):
+        WAMPolicy.from_pretrained(out)

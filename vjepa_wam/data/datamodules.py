@@ -211,14 +211,13 @@ class WAMDataModule(L.LightningDataModule):
 
     # -- latent cache ----------------------------------------------------------------------------
     def expected_encoder_identity(self) -> dict:
-        from vjepa_wam.encoders.checkpoints import weights_digest
-        from vjepa_wam.encoders.registry import encoder_entry
+        from vjepa_wam.encoders.registry import encoder_entry, weights_identity
 
         contract = encoder_entry(self.encoder).contract
         if self.image_size is not None:
             contract = dataclasses.replace(contract, resolution=int(self.image_size))
         try:
-            digest = weights_digest(self.encoder_weights)
+            digest = weights_identity(self.encoder, self.encoder_weights)
         except FileNotFoundError as err:
             raise FileNotFoundError(f"model.init_args.encoder_weights: {err}") from err
         return {"name": self.encoder, "weights": self.encoder_weights, "weights_sha256": digest, "key": contract.key()}

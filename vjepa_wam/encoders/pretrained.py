@@ -75,6 +75,7 @@ def _builder(base: EncoderEntry, path: Path, sha256: str) -> Builder:
                 " (a partial checkout or a re-export without its recipe); restore both files together"
             )
         load_weights(encoder, ckpt.resolve_weights(str(file)))
+        encoder.weights = str(file)  # what its identity (latent manifests) digests
         return encoder
 
     return build
@@ -104,6 +105,7 @@ def register_recipe(recipe: Mapping, weights: Path) -> EncoderEntry:
             FORMAT.format(file=weights.name),
             description,
             pretrained=True,
+            default_weights=str(weights),
         )
     )
 

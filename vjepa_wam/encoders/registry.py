@@ -48,6 +48,7 @@ class EncoderEntry:
         description: one line for ``vjepa-wam encoders``.
         pretrained: the default weights are trained ones shipped with the package (``vjepa_wam.encoders.pretrained``);
             False: official weights must be given, or the seeded random init is used.
+        default_weights: pretrained entries: the shipped weights file, built when no ``weights`` are given.
     """
 
     name: str
@@ -57,6 +58,7 @@ class EncoderEntry:
     weight_format: str
     description: str
     pretrained: bool = False
+    default_weights: str | None = None
 
 
 _REGISTRY: dict[str, EncoderEntry] = {}
@@ -156,3 +158,11 @@ def unknown_options(name: str, options: dict) -> None:
     """Builders call this with what is left of their options: any left is a user error."""
     if options:
         raise ValueError(f"encoder {name!r}: unknown option(s) {sorted(options)}")
+
+
+def weights_identity(name: str, weights: str | None) -> str | None:
+    """The sha256 of the weights ``build_encoder(name, weights=weights)`` loads: ``weights``, else the entry's shipped
+    default; None for the seeded random init.  What checkpoints, latent caches and the policy server compare."""
+    from vjepa_wam.encoders.checkpoints import weights_digest
+
+    return weights_digest(weights if weights is not None else encoder_entry(name).default_weights)

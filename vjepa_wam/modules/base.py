@@ -286,13 +286,13 @@ class StageModule(L.LightningModule):
     # -- checkpoints ----------------------------------------------------------------------------
     def identity(self) -> dict[str, Any]:
         from vjepa_wam.encoders import encoder_entry
-        from vjepa_wam.encoders.checkpoints import weights_digest
+        from vjepa_wam.encoders.registry import weights_identity
 
         hp = self.hparams
         return {
             "stage": self.stage,
             "encoder": {"name": hp.encoder, "weights": hp.encoder_weights,
-                        "weights_sha256": weights_digest(hp.encoder_weights), "image_size": hp.image_size,
+                        "weights_sha256": weights_identity(hp.encoder, hp.encoder_weights), "image_size": hp.image_size,
                         "contract_key": self.encoder_contract.key(), "family": encoder_entry(hp.encoder).family},
             "text_encoder": {"name": hp.text_encoder, "path": hp.text_encoder_path},
             "views": self.views,

@@ -51,6 +51,8 @@ class PolicyConfig:
         blind: every visual latent zeroed (the blind control).
         normalizer: ``{"mode", "actions_low", "actions_high", "state_low", "state_high"}`` (lists).
         past_offset: control steps between the past and the current frame of an observation.
+        encoder_weights_sha256: sha256 of the encoder weights the policy was trained with (None: the seeded init,
+            or an export older than this field): the rebuilt encoder's weights must match it.
         training: provenance (stage, global step, epoch), for the model card.
     """
 
@@ -72,6 +74,7 @@ class PolicyConfig:
     blind: bool
     normalizer: dict[str, Any]
     past_offset: int = PAST_OFFSET
+    encoder_weights_sha256: str | None = None
     training: dict[str, Any] = field(default_factory=dict)
 
     # -- reading ---------------------------------------------------------------------------------------
@@ -87,6 +90,7 @@ class PolicyConfig:
         enc = meta["encoder"]
         return cls(
             encoder=enc["name"], encoder_weights=enc.get("weights"), image_size=enc.get("image_size"),
+            encoder_weights_sha256=enc.get("weights_sha256"),
             encoder_contract_key=enc["contract_key"], text_encoder=meta["text_encoder"]["name"],
             text_encoder_path=meta["text_encoder"].get("path"), views=list(meta["views"]),
             state_dim=int(hp["state_dim"]), action_dim=int(hp["action_dim"]), chunk=int(hp["chunk"]),
@@ -136,7 +140,17 @@ class PolicyConfig:
     def build_encoder(self, device: str | torch.device = "cpu"):
         """The frozen encoder, rebuilt; its contract must be the one the policy was trained with."""
         from vjepa_wam.encoders import build_encoder
+        from vjepa_wam.encoders.registry import encoder_entry, weights_identity
 
+        if self.encoder_weights_sha256 is not None:
+            found = weights_identity(self.encoder, self.encoder_weights)
+            if found != self.encoder_weights_sha256:
+                shipped = encoder_entry(self.encoder).default_weights
+                where = self.encoder_weights or shipped or "its seeded init (no weights)"
+                raise ValueError(
+                    f"encoder {self.encoder!r}: {where} now has sha256 {found}, the policy was trained with "
+                    f"{self.encoder_weights_sha256}: its latents would differ. Restore those weights (or retrain)"
+                )
         overrides = {} if self.image_size is None else {"resolution": self.image_size}
         encoder = build_encoder(self.encoder, weights=self.encoder_weights, device=device, **overrides)
         if encoder.contract.key() != self.encoder_contract_key:
