@@ -10,8 +10,8 @@ readable (``"complete": false``).
 
 A cell (in distribution, a category, pooled shifted) reports the mean over seeds of the per-seed success rate and a
 95% interval from a two-level bootstrap (seeds with replacement, then episodes within each drawn seed), so it holds
-the spread across training seeds as well as the episode noise.  ``margins`` give, per encoder, the difference to
-the reference encoder (the first listed) in distribution and pooled under shift, with the same bootstrap.
+the spread across training seeds as well as the episode noise.  ``margins`` give, per encoder, the reference
+encoder's (the first listed) success minus its own, in distribution and pooled under shift, with the same bootstrap.
 
 Scales: ``cpu`` (seeds 7, 8, 9; 2,200 steps; 4 episodes per instruction and level: 24 per cell) and ``quick``
 (seed 7; 300 steps; 1 per instruction and level: 6 per cell).
