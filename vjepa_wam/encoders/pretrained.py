@@ -63,13 +63,11 @@ def load_weights(encoder: FrozenEncoder, path: Path) -> None:
 
 def _builder(base: EncoderEntry, path: Path, sha256: str) -> Builder:
     def build(name: str, contract: PreprocessContract, weights: str | None, **options: object) -> FrozenEncoder:
-        from vjepa_wam.data.shards import sha256_file
-
         encoder = base.builder(name, contract, None, **options)
         if torch.get_default_device().type == "meta":
             return encoder  # parameter counts (``vjepa-wam encoders``): nothing to load
         file = Path(weights) if weights is not None else path
-        if weights is None and (not file.is_file() or sha256_file(file) != sha256):
+        if weights is None and (not file.is_file() or ckpt.weights_digest(str(file)) != sha256):
             raise ValueError(
                 f"encoder {name!r}: {file} is missing or its sha256 differs from {path.with_suffix('.json')}"
                 " (a partial checkout or a re-export without its recipe); restore both files together"
