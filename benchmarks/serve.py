@@ -51,8 +51,8 @@ def synthetic_export(out: Path, name: str) -> Path:
     from benchmarks.setup import CPU, REFERENCE
     from vjepa_wam.encoders import encoder_entry
     from vjepa_wam.models import ActionExpertConfig, PredictorConfig
-    from vjepa_wam.serve.config import PolicyConfig
-    from vjepa_wam.serve.export import CONFIG, WEIGHTS, write_manifest
+    from vjepa_wam.policy.policy_config import PolicyConfig
+    from vjepa_wam.policy.export import CONFIG, WEIGHTS, write_manifest
 
     r = {"reference": REFERENCE, "cpu": CPU}[name]
     contract = encoder_entry(r.encoder).contract

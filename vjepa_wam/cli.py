@@ -120,13 +120,13 @@ def _encoders(argv: list[str]) -> None:
 
 
 def _deploy(command: str, argv: list[str]) -> None:
-    """``serve`` / ``export`` (``vjepa_wam.serve``), given the run's merged ``--config`` YAML when named."""
+    """``serve`` (``vjepa_wam.serve.server``) or ``export`` (``vjepa_wam.policy.export``), given the ``--config``."""
     import importlib
 
     peek = argparse.ArgumentParser(add_help=False)
     peek.add_argument("--config", action="append")
     known, _ = peek.parse_known_args(argv)
-    module = importlib.import_module(f"vjepa_wam.serve.{'server' if command == 'serve' else 'export'}")
+    module = importlib.import_module("vjepa_wam.serve.server" if command == "serve" else "vjepa_wam.policy.export")
     try:
         module.main(argv, _load_yaml_configs(known.config) if known.config else None)
     except (ValueError, FileNotFoundError) as err:  # a bad input: one line, no traceback

@@ -14,7 +14,7 @@ import torch
 from tests.serve.test_policy import requests
 from vjepa_wam.cli import run_cli
 from vjepa_wam.policy import WAMPolicy
-from vjepa_wam.serve.export import export, read_export, write_manifest
+from vjepa_wam.policy.export import export, read_export, write_manifest
 
 REPO = Path(__file__).resolve().parents[2]
 

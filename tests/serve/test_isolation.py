@@ -13,7 +13,7 @@ import torch
 
 from tests.serve.test_policy import requests
 from vjepa_wam.policy import WAMPolicy
-from vjepa_wam.serve.config import read_checkpoint
+from vjepa_wam.policy.policy_config import read_checkpoint
 from vjepa_wam.serve.protocol import Observation, ObservationSpec
 from vjepa_wam.serve.server import Batcher, PolicyServer, build_parser, check_arguments
 

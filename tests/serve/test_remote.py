@@ -9,7 +9,7 @@ from tests.serve.test_policy import requests
 from vjepa_wam.control import ControlConfig
 from vjepa_wam.policy import WAMPolicy
 from vjepa_wam.serve.client import RemotePolicy
-from vjepa_wam.serve.export import export
+from vjepa_wam.policy.export import export
 from vjepa_wam.sim import list_episodes, run_evaluation
 from vjepa_wam.sim.evaluate import load_policy
 

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from vjepa_wam.policy import WAMPolicy
-from vjepa_wam.serve.config import PolicyConfig, add_embodiment_arguments
+from vjepa_wam.policy.policy_config import PolicyConfig, add_embodiment_arguments
 from vjepa_wam.serve.protocol import (
     EPISODE_END,
     MAX_IMAGE_SIDE,
@@ -427,8 +427,8 @@ def load_policy(args: argparse.Namespace, run_config: dict | None = None) -> tup
     YAML when given)."""
     from vjepa_wam.io import sha256_file
     from vjepa_wam.models.inference import InferenceOptions
-    from vjepa_wam.serve.config import check_run_config, read_checkpoint, with_embodiment
-    from vjepa_wam.serve.export import read_export_with_identity
+    from vjepa_wam.policy.policy_config import check_run_config, read_checkpoint, with_embodiment
+    from vjepa_wam.policy.export import read_export_with_identity
 
     options = InferenceOptions(dtype=args.dtype, compile=args.compile)
     if args.model:

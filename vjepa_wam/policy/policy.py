@@ -31,7 +31,7 @@ from vjepa_wam.data.normalization import Normalizer
 from vjepa_wam.encoders.base import FrozenEncoder
 from vjepa_wam.models.inference import FastPolicyCore, InferenceOptions, Prompt
 from vjepa_wam.models.wam import WorldActionModel
-from vjepa_wam.serve.config import PolicyConfig, read_checkpoint
+from vjepa_wam.policy.policy_config import PolicyConfig, read_checkpoint
 
 
 class EpisodeNoise:
@@ -152,7 +152,7 @@ class WAMPolicy:
     def from_pretrained(cls, directory: str | Path, device: str = "cpu", noise_seed: int | None = 0,
                         options: InferenceOptions | None = None) -> WAMPolicy:
         """The policy of an exported folder (``vjepa-wam export``: safetensors + config.json), loaded strictly."""
-        from vjepa_wam.serve.export import read_export
+        from vjepa_wam.policy.export import read_export
 
         return cls.from_config(*read_export(directory), device=device, noise_seed=noise_seed, options=options)
 
