@@ -63,13 +63,13 @@ lint: $(STAMP)
 	$(PY) -m ruff check .
 
 demo: $(STAMP)
-	$(PY) -m vjepa_wam.demo
+	$(PY) -m experiments.demo
 
 demo-blind: $(STAMP)
-	$(PY) -m vjepa_wam.demo --blind
+	$(PY) -m experiments.demo --blind
 
 demo-shift: $(STAMP)
-	$(PY) -m vjepa_wam.demo --shift
+	$(PY) -m experiments.demo --shift
 
 # LIBERO for real at CPU scale (hours, docs/libero_cpu.md): scripted-expert demonstrations in LIBERO's HDF5 layout,
 # conversion, latents, fit, evaluation on the fixed init states; -controls adds the blind, language-swapped and expert
@@ -86,15 +86,15 @@ ENCODERS ?=
 # Tiny encoders trained here by their families' objectives (15 min each), probed against their random twins;
 # those that beat them are shipped into vjepa_wam/encoders/weights/ (docs/encoders_pretraining.md).
 encoder-pretrain: $(STAMP)
-	$(PY) -m vjepa_wam.encoder_pretrain --ship $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
+	$(PY) -m experiments.encoder_pretrain --ship $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
 
 # The pretrained encoders, 3 seeds, in distribution and under the 7 shift categories (hours; SCALE=quick: 1 seed,
 # shorter; SCALE=demo: the single-seed sweep of the random tiny encoders).
 encoder-sweep: $(STAMP)
-	$(PY) -m vjepa_wam.sweep encoders --scale $(or $(SCALE),cpu) --workers $(or $(WORKERS),1) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
+	$(PY) -m experiments.sweep encoders --scale $(or $(SCALE),cpu) --workers $(or $(WORKERS),1) $(if $(strip $(ENCODERS)),--encoders $(ENCODERS))
 
 ablations: $(STAMP)
-	$(PY) -m vjepa_wam.sweep ablations --scale $(or $(SCALE),demo)
+	$(PY) -m experiments.sweep ablations --scale $(or $(SCALE),demo)
 
 LOGDIR ?= runs
 tensorboard: $(STAMP)

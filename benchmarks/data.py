@@ -76,7 +76,7 @@ def throughput(dm, encoder=None, repeats: int = 2) -> float:
 def prepare(tmp: Path, args: argparse.Namespace, results: dict) -> Path:
     """Synthetic LIBERO-layout dataset + tiny latent caches at every precision; records their sizes."""
     from data_prep.latents import write_latents
-    from data_prep.synthetic import prepare_tiny_libero
+    from data_prep.testing import prepare_tiny_libero
     from vjepa_wam.data import latent_cache as lc
     from vjepa_wam.data.samples import SampleSpec
 

@@ -80,7 +80,7 @@ def stream_share(tmp: Path, rounds: int, frames: int, size: int) -> dict:
     from data_prep.libero_hdf5 import LiberoHDF5Source
     from data_prep.shards import write_dataset
     from data_prep.stats import compute_stats
-    from data_prep.synthetic import write_libero_hdf5
+    from data_prep.testing import write_libero_hdf5
     from data_prep.text import write_text_cache
     from vjepa_wam.data.datamodules import JointDataModule
     from vjepa_wam.data.shards import sha256_file

@@ -155,7 +155,7 @@ def main() -> None:
             "the frames the policy uses (2 per decision); MuJoCo 3.3.2 EGL/llvmpipe on CPU",
         }
     if args.demo_gen:
-        from data_prep.demo_gen import generate_demos
+        from experiments.demo_gen import generate_demos
 
         with tempfile.TemporaryDirectory() as tmp:
             summary = generate_demos(tmp, episodes=args.demo_gen, seed=0, workers=2)

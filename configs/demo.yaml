@@ -2,7 +2,7 @@
 # CPU.  Frozen encoder: the seeded V-JEPA 2.1-architecture tiny encoder with 16 px patches, 4 x 4 latent tokens per
 # 64 px frame (swap in real weights with --model.init_args.encoder vjepa2_1_vitl16
 # --model.init_args.encoder_weights PATH: the data section follows the model's);
-# text: the offline MiniLM.  Data root written by `make demo` (python -m vjepa_wam.demo).
+# text: the offline MiniLM.  Data root written by `make demo` (python -m experiments.demo).
 seed_everything: 7
 trainer:
   accelerator: cpu

@@ -57,7 +57,7 @@ CASES: list[tuple[str, str, list[str]]] = [
 
 
 def _weights(path: Path, seed: int = 0, rename: bool = False) -> Path:
-    from data_prep.synthetic import write_encoder_weights
+    from data_prep.testing import write_encoder_weights
 
     return write_encoder_weights(path, "vjepa2_1_tiny", seed=seed, rename_key=rename)
 
@@ -66,7 +66,7 @@ def prepare(work: Path) -> dict[str, str]:
     """Tiny data under ``work/data``; a copy holds a latent cache encoded with ``weights/enc.pt``, whose content is
     then replaced (same path, other weights)."""
     from data_prep.latents import write_latents
-    from data_prep.synthetic import prepare_tiny_libero
+    from data_prep.testing import prepare_tiny_libero
     from vjepa_wam.data.samples import SampleSpec
 
     root = prepare_tiny_libero(work / "data" / "tiny", stride=4, chunk=16)

@@ -28,7 +28,7 @@ import numpy as np
 from data_prep.cli import main as prep
 from data_prep.libero_hdf5 import LiberoHDF5Source
 from data_prep.shards import write_dataset
-from data_prep.synthetic import (
+from data_prep.testing import (
     LeRobotSpec,
     flip_bit,
     relist_shard,
@@ -222,7 +222,7 @@ class Cases:
                 "--preset libero`)", run_prep(["libero-hdf5", "--src", str(src), "--out", str(self.tmp / "sp")]))
 
     def datamodule_flip(self):
-        from data_prep.tiny import prepare_tiny_libero
+        from data_prep.testing import prepare_tiny_libero
         from vjepa_wam.data.datamodules import JointDataModule
 
         root = prepare_tiny_libero(self.tmp / "tiny", n_files=2, n_demos=1, T=12, image_size=32, stride=4, chunk=4)

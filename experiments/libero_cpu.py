@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from vjepa_wam.demo import _bin, _last_checkpoint, convert_and_encode, run, train_and_evaluate
+from experiments.demo import _bin, _last_checkpoint, convert_and_encode, run, train_and_evaluate
 from vjepa_wam.io import write_json_atomic
 
 REPO = Path(__file__).resolve().parents[1]
@@ -154,7 +154,7 @@ class Pipeline:
         return read_results(found[-1]) if found else []
 
     def write_results(self) -> dict:
-        from vjepa_wam.shift_sweep import cell_summary
+        from experiments.shift_sweep import cell_summary
         from vjepa_wam.sim.libero import LIBERO_PROTOCOL, benchmark_tasks
 
         rng = np.random.default_rng(0)

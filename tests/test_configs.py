@@ -34,9 +34,13 @@ def _print_config(capsys, *configs: str) -> str:
 @pytest.mark.parametrize("config", FULL)
 def test_reference_config_parses(capsys, config):
     out = _print_config(capsys, config)
+    if config.startswith("configs/encoder_pretrain/"):  # the encoder-pretraining study's stage and corpus
+        assert "class_path: experiments.pretraining.module.EncoderPretraining" in out
+        assert "class_path: experiments.pretraining.corpus.VideoCorpusDataModule" in out
+        return
     assert "class_path: vjepa_wam.modules." in out
-    # the tiny configs' datamodule writes its own dataset with the converter tools (data_prep.tiny)
-    assert "class_path: vjepa_wam.data." in out or "class_path: data_prep.tiny.TinySyntheticDataModule" in out
+    # the tiny configs' datamodule writes its own dataset with the converter tools (data_prep.testing)
+    assert "class_path: vjepa_wam.data." in out or "class_path: data_prep.testing.TinySyntheticDataModule" in out
 
 
 @pytest.mark.parametrize("fragment", FRAGMENTS)
@@ -61,7 +65,7 @@ def test_no_absolute_paths_in_configs():
 def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
     import yaml
 
-    from vjepa_wam import demo
+    from experiments import demo
 
     cfg = yaml.safe_load((REPO / "configs/demo.yaml").read_text())
     assert cfg["model"]["init_args"]["encoder"] == demo.ENCODER and "encoder" not in cfg["data"]["init_args"]

@@ -1,8 +1,8 @@
 """The project's import graph: no cycles, and the layers depend one way.
 
-Every ``.py`` under ``vjepa_wam/``, ``data_prep/`` and ``benchmarks/`` is parsed with ``ast``; every import
-statement counts, at module level or inside a function (a function-level import still makes the two files
-depend on each other).  An edge goes from a file to each project file it imports: the module itself when the
+Every ``.py`` under ``vjepa_wam/``, ``data_prep/``, ``experiments/`` and ``benchmarks/`` is parsed with ``ast``;
+every import statement counts, at module level or inside a function (a function-level import still makes the two
+files depend on each other).  An edge goes from a file to each project file it imports: the module itself when the
 name is a module, else the package's ``__init__``; ``from pkg import name`` adds ``pkg/name.py`` when that is
 a submodule; importing ``a.b.c`` also runs ``a/__init__`` and ``a/b/__init__``, so those are edges too.
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("vjepa_wam", "data_prep", "benchmarks")
+PACKAGES = ("vjepa_wam", "data_prep", "experiments", "benchmarks")
 BOTTOM = ("vjepa_wam.nn", "vjepa_wam.io")  # import nothing of the project
 
 
@@ -95,6 +95,9 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
     rules = [
         ("vjepa_wam", "data_prep", "the package imports nothing of the converter tools"),
         ("vjepa_wam", "benchmarks", "the package imports nothing of the benchmarks"),
+        ("vjepa_wam", "experiments", "the package imports nothing of the experiments"),
+        ("data_prep", "experiments", "the converter tools import nothing of the experiments"),
+        ("data_prep", "benchmarks", "the converter tools import nothing of the benchmarks"),
         ("vjepa_wam.encoders", "vjepa_wam.models", "encoders depend on nn/ only; models/ may import encoders/"),
     ]
     bad = []

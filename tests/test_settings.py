@@ -15,7 +15,7 @@ from vjepa_wam.settings import Free, Nested, OneOf, Range, SettingError, check_s
 
 #: the packages whose classes users configure (simulators are configured through RolloutEvaluation's fields)
 PACKAGES = ("vjepa_wam.modules", "vjepa_wam.data", "vjepa_wam.callbacks", "vjepa_wam.control", "vjepa_wam.serve",
-            "vjepa_wam.models", "data_prep.tiny")
+            "vjepa_wam.models", "data_prep.testing", "experiments.pretraining")
 CONFIGURED = (L.LightningModule, L.LightningDataModule, L.Callback)
 #: ``*Config`` dataclasses that no user sets, and why
 INTERNAL = {"StreamConfig": "built by WAMDataModule from its own checked arguments"}
@@ -36,7 +36,7 @@ def config_classes() -> list[type]:
     found: dict[str, type] = {}
     for module in _modules():
         for obj in vars(module).values():
-            ours = inspect.isclass(obj) and obj.__module__.startswith(("vjepa_wam", "data_prep"))
+            ours = inspect.isclass(obj) and obj.__module__.startswith(("vjepa_wam", "data_prep", "experiments"))
             if ours and (issubclass(obj, CONFIGURED) or (dataclasses.is_dataclass(obj) and obj.__name__.endswith(
                     "Config"))):
                 found[f"{obj.__module__}.{obj.__qualname__}"] = obj
@@ -51,7 +51,7 @@ def fields(cls: type) -> dict[str, inspect.Parameter | dataclasses.Field]:
         return {f.name: f for f in dataclasses.fields(cls)}
     out: dict = {}
     for klass in reversed(cls.__mro__):
-        if klass.__module__.startswith(("vjepa_wam", "data_prep")) and "__init__" in vars(klass):
+        if klass.__module__.startswith(("vjepa_wam", "data_prep", "experiments")) and "__init__" in vars(klass):
             for p in inspect.signature(klass.__init__).parameters.values():
                 if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD):
                     out[p.name] = p

@@ -1,13 +1,14 @@
 """Writing files: atomically (a temporary file beside the target, then ``os.replace``) and MP4 videos (PyAV).
 
-Every file the project writes in place goes through :func:`atomic_path` (or the text / bytes / JSON shorthands),
-so a reader, a crash or a second process never sees a half-written file: the temporary file lives in the
-target's directory (the rename stays on one file system, hence atomic), carries the writer's pid (two processes
-writing the same file never share a temporary file), is flushed to disk before the rename and removed when the
-write fails.  :func:`write_video` is the one MP4 encoder (episode shards, rollout videos, synthetic LeRobot
-datasets); :func:`sha256_file` the one streamed file hash.  Reading: :func:`read_json` is the one JSON reader of
-the files a user points us at (manifests, stats, indexes), and :class:`DataError` the error for a file that is not
-what it claims to be.  This module imports nothing else of ``vjepa_wam``.
+Every file the project writes in place goes through :func:`atomic_path` (or the text / bytes / JSON shorthands and
+:func:`save_torch_atomic` for ``torch.save``), so a reader, a crash or a second process never sees a half-written
+file: the temporary file lives in the target's directory (the rename stays on one file system, hence atomic),
+carries the writer's pid (two processes writing the same file never share a temporary file), is flushed to disk
+before the rename and removed when the write fails.  :func:`write_video` is the one MP4 encoder (episode shards,
+rollout videos, synthetic LeRobot datasets); :func:`sha256_file` the one streamed file hash.  Reading:
+:func:`read_json` is the one JSON reader of the files a user points us at (manifests, stats, indexes), and
+:class:`DataError` the error for a file that is not what it claims to be.  This module imports nothing else of
+``vjepa_wam``.
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
@@ -86,6 +87,17 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 def write_json_atomic(path: str | Path, obj: Any, indent: int = 1, sort_keys: bool = True) -> Path:
     """JSON and a final newline (sorted keys by default: the same object always gives the same bytes)."""
     return write_text_atomic(path, json.dumps(obj, sort_keys=sort_keys, indent=indent) + "\n")
+
+
+def save_torch_atomic(obj: object, path: str | Path) -> Path:
+    """``torch.save`` of ``obj`` to ``path`` atomically (parent folders created); torch is imported on first use."""
+    import torch
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+    return path
 
 
 def write_video(

@@ -1,6 +1,6 @@
 # Encoder pretraining of wan2_2_vae_tiny on the simulator video corpus:
 # WAN-like causal VAE: reconstruction + KL, 5-frame clips (temporal compression 2).
-# run by `make encoder-pretrain` (python -m vjepa_wam.encoder_pretrain), which resumes from the TimeBudget's last.ckpt.
+# run by `make encoder-pretrain` (python -m experiments.encoder_pretrain), which resumes from the TimeBudget's last.ckpt.
 seed_everything: 0
 trainer:
   accelerator: cpu
@@ -17,7 +17,7 @@ trainer:
     - class_path: vjepa_wam.callbacks.TimeBudget
       init_args: {seconds: 900, dirpath: results/pretrain/wan2_2_vae_tiny, every_n_steps: 100}  # the driver sets seconds and dirpath
 model:
-  class_path: vjepa_wam.modules.EncoderPretraining
+  class_path: experiments.pretraining.module.EncoderPretraining
   init_args:
     objective: vae
     encoder: wan2_2_vae_tiny
@@ -25,5 +25,5 @@ model:
     weight_decay: 0.04
     warmup_fraction: 0.1
 data:
-  class_path: vjepa_wam.data.video_corpus.VideoCorpusDataModule
+  class_path: experiments.pretraining.corpus.VideoCorpusDataModule
   init_args: {root: results/pretrain/corpus, clip_frames: 5, clip_stride: 2, batch_size: 8}

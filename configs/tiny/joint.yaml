@@ -35,7 +35,7 @@ model:
       init_args: {lr: 1.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}
     latent_map_every_n_steps: 2
 data:
-  class_path: data_prep.tiny.TinySyntheticDataModule
+  class_path: data_prep.testing.TinySyntheticDataModule
   init_args:
     root: data/tiny/root
     latents: cached

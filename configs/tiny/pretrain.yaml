@@ -28,7 +28,7 @@ model:
     predictor: {depth: 2, dim: 64, heads: 4, head_dim: 16, mlp_ratio: 2.0, cond_heads: 4}
     latent_map_every_n_steps: 2
 data:
-  class_path: data_prep.tiny.TinySyntheticDataModule
+  class_path: data_prep.testing.TinySyntheticDataModule
   init_args:
     root: data/tiny/root
     latents: online

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from data_prep.synthetic import prepare_tiny_libero
+from data_prep.testing import prepare_tiny_libero
 
 STRIDE, CHUNK, T = 4, 8, 24
 

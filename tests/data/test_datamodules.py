@@ -8,7 +8,7 @@ import shutil
 import pytest
 import torch
 
-from data_prep.synthetic import flip_bit, relist_shard, write_foreign_tar
+from data_prep.testing import flip_bit, relist_shard, write_foreign_tar
 from vjepa_wam import constants as K
 from vjepa_wam.data.datamodules import JointDataModule, PretrainDataModule
 from vjepa_wam.data.shards import ShardError

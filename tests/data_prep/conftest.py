@@ -1,10 +1,10 @@
-"""Synthetic sources in the exact real layouts (writers live in data_prep.synthetic, shared with the demo)."""
+"""Synthetic sources in the exact real layouts (writers live in data_prep.testing, shared with the demo)."""
 
 from __future__ import annotations
 
 import pytest
 
-from data_prep.synthetic import write_libero_hdf5
+from data_prep.testing import write_libero_hdf5
 
 
 @pytest.fixture

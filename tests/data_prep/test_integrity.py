@@ -13,7 +13,7 @@ import pytest
 from data_prep.cli import main
 from data_prep.libero_hdf5 import LiberoHDF5Source
 from data_prep.shards import write_dataset
-from data_prep.synthetic import flip_bit, relist_shard, write_foreign_tar
+from data_prep.testing import flip_bit, relist_shard, write_foreign_tar
 from vjepa_wam.data.shards import iter_episodes
 
 

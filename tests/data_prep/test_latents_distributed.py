@@ -17,7 +17,7 @@ import pytest
 from data_prep.latents import Ranks, write_latents
 from data_prep.libero_hdf5 import LiberoHDF5Source
 from data_prep.shards import write_dataset
-from data_prep.synthetic import write_libero_hdf5
+from data_prep.testing import write_libero_hdf5
 from vjepa_wam.data.samples import SampleSpec
 
 REPO = Path(__file__).resolve().parents[2]

@@ -11,7 +11,7 @@ import pytest
 from data_prep.cli import main
 from data_prep.lerobot import LeRobotSource
 from data_prep.shards import EpisodeError, write_dataset
-from data_prep.synthetic import GR1_MODALITY, LeRobotSpec, synthetic_frames, write_lerobot_dataset
+from data_prep.testing import GR1_MODALITY, LeRobotSpec, synthetic_frames, write_lerobot_dataset
 from vjepa_wam.data.shards import iter_episodes
 
 DROID_KEYS = (

@@ -14,7 +14,7 @@ import data_prep.shards as prep_shards
 from data_prep.cli import main
 from data_prep.libero_hdf5 import PAPER_SET, LiberoHDF5Source, paper_set_note
 from data_prep.shards import EpisodeError, write_dataset
-from data_prep.synthetic import write_libero_hdf5
+from data_prep.testing import write_libero_hdf5
 from vjepa_wam.data.shards import iter_episodes, sha256_file
 
 

@@ -116,7 +116,7 @@ def test_latents_manifest_resume_and_precisions(root):
 
 
 def test_lerobot_v30_end_to_end_to_batches_in_both_modes(tmp_path):
-    from data_prep.synthetic import LeRobotSpec, write_lerobot_dataset
+    from data_prep.testing import LeRobotSpec, write_lerobot_dataset
     from vjepa_wam import constants as K
     from vjepa_wam.data.datamodules import JointDataModule
 

@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory):
-    from data_prep.synthetic import prepare_tiny_libero
+    from data_prep.testing import prepare_tiny_libero
 
     return prepare_tiny_libero(tmp_path_factory.mktemp("tiny"), stride=4, chunk=16)
 

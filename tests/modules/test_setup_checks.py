@@ -37,7 +37,7 @@ def root(tiny_root, tmp_path):
 
 
 def _weights(path: Path, seed: int = 0, rename: bool = False) -> Path:
-    from data_prep.synthetic import write_encoder_weights
+    from data_prep.testing import write_encoder_weights
 
     return write_encoder_weights(path, "vjepa2_1_tiny", seed=seed, rename_key=rename)
 

@@ -107,7 +107,7 @@ def test_ablation_switches(tiny_root, ablation, future_queries, lam):
         [str(REPO / "configs/tiny/joint.yaml"), str(REPO / f"configs/ablations/{ablation}.yaml")], device="cpu"
     )
     assert module.predictor_cfg.future_queries is future_queries and module.hparams.lambda_future == lam
-    from data_prep.tiny import TinySyntheticDataModule
+    from data_prep.testing import TinySyntheticDataModule
 
     dm = TinySyntheticDataModule(root=str(tiny_root), latents="cached", encoder="vjepa2_1_tiny",
                                  text_encoder="tiny_text", chunk=16, decision_stride=4, batch_size=2, num_workers=0)

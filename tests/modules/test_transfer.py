@@ -95,7 +95,7 @@ def _lerobot_root(tmp: Path, name: str, **spec) -> Path:
     from data_prep.lerobot import LeRobotSource
     from data_prep.shards import write_dataset
     from data_prep.stats import compute_stats
-    from data_prep.synthetic import LeRobotSpec, write_lerobot_dataset
+    from data_prep.testing import LeRobotSpec, write_lerobot_dataset
     from data_prep.text import write_text_cache
 
     preset = spec.pop("preset", None)
@@ -109,7 +109,7 @@ def _lerobot_root(tmp: Path, name: str, **spec) -> Path:
 
 @pytest.mark.integration
 def test_droid_pretraining_initializes_gr1_and_real_robot_runs(run_fit, tmp_path):
-    from data_prep.synthetic import GR1_MODALITY
+    from data_prep.testing import GR1_MODALITY
 
     droid = _lerobot_root(tmp_path, "droid", version="v3.0", n_episodes=2, T=30, fps=15.0, action_dim=8,
                           droid_instructions=True, preset="droid",

@@ -66,7 +66,7 @@ def demo_layout_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> Path:
-    from data_prep.synthetic import prepare_tiny_libero
+    from data_prep.testing import prepare_tiny_libero
     from vjepa_wam.cli import run_cli
 
     base = tmp_path_factory.mktemp("serve_tiny")

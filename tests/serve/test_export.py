@@ -84,7 +84,7 @@ def test_an_export_travels_alone_and_any_changed_file_is_refused_by_name(tmp_pat
     """The encoder's weights live in the run; the export copied elsewhere holds them, the run deleted."""
     import shutil
 
-    from data_prep.synthetic import write_encoder_weights
+    from data_prep.testing import write_encoder_weights
     from tests.serve.conftest import write_checkpoint
 
     run = tmp_path / "run"

@@ -36,7 +36,7 @@ def client_python(request) -> Path:
 
 
 def test_a_copied_export_serves_the_light_client_with_the_run_deleted(tmp_path, client_python, serving):
-    from data_prep.synthetic import write_encoder_weights
+    from data_prep.testing import write_encoder_weights
     from tests.serve.conftest import write_checkpoint
     from vjepa_wam.policy.export import export
 

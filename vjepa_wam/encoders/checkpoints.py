@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from vjepa_wam.io import atomic_path, sha256_file
+from vjepa_wam.io import sha256_file
 
 SAFETENSORS_INDEXES = ("model.safetensors.index.json", "diffusion_pytorch_model.safetensors.index.json")
 SAFETENSORS_FILES = ("model.safetensors", "diffusion_pytorch_model.safetensors")
@@ -162,13 +162,6 @@ def is_hf_dir(path: Path, key: str = "model_type") -> bool:
     """A directory whose ``config.json`` carries ``key`` (transformers: model_type; diffusers: _class_name)."""
     config = path / "config.json"
     return path.is_dir() and config.is_file() and key in read_json(config)
-
-
-def atomic_save(obj: object, path: Path) -> None:
-    """``torch.save`` through a temporary file and ``os.replace`` so readers never see a partial file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(path) as tmp:
-        torch.save(obj, tmp)
 
 
 _DIGESTS: dict[tuple[str, int, int], str] = {}

@@ -6,7 +6,7 @@ whose architecture and preprocessing contract it keeps, the objective and its op
 seconds, the date, the linear-probe numbers against the random twin, and the weights' ``sha256``.  Every recipe
 registers ``<name>`` (``"pretrained": true`` in ``vjepa-wam encoders --json``, same family as its base); building it
 loads the shipped weights after checking their sha256 (an explicit ``weights`` path loads that file instead, in the
-same format).  ``python -m vjepa_wam.encoder_pretrain`` writes both files; the base entries stay the seeded random
+same format).  ``python -m experiments.encoder_pretrain`` writes both files; the base entries stay the seeded random
 variants the tests use.
 """
 
@@ -38,8 +38,7 @@ def save_weights(encoder: FrozenEncoder, path: Path) -> str:
     """Writes ``path`` (.safetensors) atomically; returns its sha256."""
     from safetensors.torch import save_file
 
-    from vjepa_wam.data.shards import sha256_file
-    from vjepa_wam.io import atomic_path
+    from vjepa_wam.io import atomic_path, sha256_file
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:

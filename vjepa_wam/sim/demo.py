@@ -22,7 +22,7 @@ a blind control learnt to sweep along the row just above the cubes until it pass
 block's middle reached the middle cells (0.42 against 0.54).  With the default workspace floor, ``FLOOR_M``
 above the table, only the cubes can be hit.
 The expert moves towards the target at the start height and descends once within ``DESCENT_RADIUS_M``
-(a cone): 10-35 steps at 20 Hz; the limit is 80.  ``data_prep.demo_gen --noise`` perturbs the executed
+(a cone): 10-35 steps at 20 Hz; the limit is 80.  ``experiments.demo_gen --noise`` perturbs the executed
 actions while recording the expert's clean ones (DART-style), so the demonstrations include recoveries.
 
 Like LIBERO: 7-d OSC_POSE delta actions (the expert keeps the gripper closed, +1; rotation deltas 0),
@@ -73,7 +73,7 @@ CUBE_HALF_M = 0.025  # both cubes 5 cm (the scene's red cube is 4 cm: fewer pixe
 def task_layout() -> dict[str, Any]:
     """The constants that define the task's scenes, start and expert (JSON types).
 
-    ``data_prep.demo_gen`` records them in ``demo_gen.json``, and ``vjepa_wam.demo`` refuses to reuse
+    ``experiments.demo_gen`` records them in ``demo_gen.json``, and ``experiments.demo`` refuses to reuse
     demonstrations recorded under another layout (they would train a policy on scenes it is not evaluated on).
     """
     layout = {"camera": CAMERA_POSE, "row_x": ROW_X, "cell_y": CELL_Y, "jitter_m": JITTER_M, "cube_half_m": CUBE_HALF_M,

@@ -69,7 +69,7 @@ class SceneEditor:
     """Edits of one :class:`~vjepa_wam.sim.demo.DemoEnv`'s scene, each from the scene as built (nothing accumulates):
     the front camera's pose, the light, material colours and textures, the poses and colours of boxes.
 
-    Used by :class:`DemoShifter` and by the pretraining corpus (``data_prep.video_corpus``).
+    Used by :class:`DemoShifter` and by the pretraining corpus (``experiments.video_corpus``).
 
     Args:
         env: the :class:`~vjepa_wam.sim.demo.DemoEnv`.

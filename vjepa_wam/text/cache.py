@@ -19,8 +19,7 @@ from pathlib import Path
 
 import torch
 
-from vjepa_wam.encoders.checkpoints import atomic_save
-from vjepa_wam.io import write_text_atomic
+from vjepa_wam.io import save_torch_atomic, write_text_atomic
 from vjepa_wam.text.base import FrozenTextEncoder
 
 DEFAULT_TEMPLATE = "{instruction}"
@@ -66,7 +65,7 @@ class PromptCache:
             tokens, mask = encoder.encode([text])
             entry = {"text": text, "tokens": tokens[0].cpu(), "mask": mask[0].cpu()}
             self._write_manifest(encoder, key)
-            atomic_save(entry, file)
+            save_torch_atomic(entry, file)
         self._memory[(key, text)] = (entry["tokens"], entry["mask"])
         return self._memory[(key, text)]
 

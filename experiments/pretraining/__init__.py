@@ -11,21 +11,21 @@ registry serves (``vjepa_wam.encoders.pretrained``):
 * ``video_text``: InternVideo-like video-text contrastive learning against frozen MiniLM sentence embeddings,
   :mod:`.contrastive`.
 
-``vjepa_wam.modules.EncoderPretraining`` runs an objective under Lightning; :mod:`.probe` checks the result with
-linear probes against the random twin.
+``experiments.pretraining.module.EncoderPretraining`` runs an objective under Lightning; :mod:`.probe` checks the
+result with linear probes against the random twin.
 """
 
 from __future__ import annotations
 
 import importlib
 
-from vjepa_wam.encoders.pretraining.base import PretrainObjective
+from experiments.pretraining.base import PretrainObjective
 
 OBJECTIVES = {
-    "jepa": "vjepa_wam.encoders.pretraining.jepa:JEPAObjective",
-    "dino": "vjepa_wam.encoders.pretraining.dino:DINOObjective",
-    "vae": "vjepa_wam.encoders.pretraining.vae:VAEObjective",
-    "video_text": "vjepa_wam.encoders.pretraining.contrastive:VideoTextObjective",
+    "jepa": "experiments.pretraining.jepa:JEPAObjective",
+    "dino": "experiments.pretraining.dino:DINOObjective",
+    "vae": "experiments.pretraining.vae:VAEObjective",
+    "video_text": "experiments.pretraining.contrastive:VideoTextObjective",
 }
 
 

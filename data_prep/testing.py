@@ -1,4 +1,4 @@
-"""Tiny synthetic datasets in the exact real on-disk layouts (tests, docs, the demo).
+"""Tiny synthetic datasets in the exact real on-disk layouts (tests, docs, benchmarks, ``configs/tiny``).
 
 * :func:`write_libero_hdf5`: a LIBERO demo file (``data/demo_i/obs/...``, ``actions``, ``states``, the
   ``problem_info`` JSON attribute on ``data``).
@@ -6,6 +6,13 @@
   ``meta/*.jsonl``) or v3.0 (many episodes per parquet / MP4 file, ``meta/tasks.parquet`` and
   ``meta/episodes/chunk-XXX/file-XXX.parquet`` with from/to timestamps), MP4s written by PyAV in
   H.264 or AV1, optionally with DROID's three instruction columns or GR00T's ``meta/modality.json``.
+* :func:`prepare_tiny_libero`: a tiny LIBERO-layout dataset run through the project's own converters.
+* :class:`TinySyntheticDataModule`: the real :class:`~vjepa_wam.data.datamodules.WAMDataModule` over a tiny dataset
+  that writes itself on first use (``prepare_data`` runs original-layout LIBERO HDF5 -> shards -> stats when
+  ``root`` holds no manifest, then the prompt embeddings of the configured text encoder and, in cached-latent
+  mode, the latent cache cut with the datamodule's own sample geometry), so the tiny configs (``configs/tiny/``)
+  train from a fresh clone in any order with nothing downloaded.  It lives with the converter tools it runs:
+  ``vjepa_wam`` imports nothing of ``data_prep``.
 * :func:`flip_bit`, :func:`write_foreign_tar`, :func:`relist_shard`: the damage that shard checks must catch
   (bit rot, a foreign tar listed as a shard), for tests and ``docs/integrity_cases.py``.
 
@@ -23,7 +30,12 @@ from pathlib import Path
 
 import numpy as np
 
+from data_prep.latents import write_latents
+from data_prep.text import write_text_cache
+from vjepa_wam.data import latent_cache as lc
+from vjepa_wam.data.datamodules import WAMDataModule
 from vjepa_wam.io import write_video
+from vjepa_wam.settings import POSITIVE_INT, check_settings
 
 # codec -> (PyAV encoder, pixel format, encoder options)
 VIDEO_CODECS = {
@@ -411,11 +423,9 @@ def prepare_tiny_libero(
 
     Returns the dataset root (``out/root``); ``encoder=None`` skips the latent cache (online mode only).
     """
-    from data_prep.latents import write_latents
     from data_prep.libero_hdf5 import LiberoHDF5Source
     from data_prep.shards import write_dataset
     from data_prep.stats import compute_stats
-    from data_prep.text import write_text_cache
     from vjepa_wam.data.samples import SampleSpec
 
     out = Path(out)
@@ -485,3 +495,40 @@ def relist_shard(root: str | Path, shard_path: str) -> None:
         if shard["path"] == shard_path:
             shard["sha256"], shard["bytes"] = sha256_file(root / shard_path), (root / shard_path).stat().st_size
     (root / "manifest.json").write_text(json.dumps(manifest))
+
+
+class TinySyntheticDataModule(WAMDataModule):
+    """:class:`WAMDataModule` whose dataset is synthesized at ``root`` when missing.
+
+    Args:
+        n_files: LIBERO HDF5 files (one instruction each).
+        n_demos: demonstrations per file.
+        episode_length: frames per demonstration.
+        source_image_size: side of the synthetic camera images.
+        **kwargs: :class:`WAMDataModule` arguments (``root`` must end in ``/root``: sources go beside it).
+    """
+
+    SETTINGS = {"n_files": POSITIVE_INT, "n_demos": POSITIVE_INT, "episode_length": POSITIVE_INT,
+                "source_image_size": POSITIVE_INT}
+
+    def __init__(
+        self, n_files: int = 2, n_demos: int = 2, episode_length: int = 24, source_image_size: int = 32, **kwargs
+    ) -> None:
+        check_settings("data.init_args", type(self), locals())
+        super().__init__(**kwargs)
+        if self.root.name != "root":
+            raise ValueError(f"TinySyntheticDataModule root must end in '/root' (got {self.root})")
+        self.synthetic = {"n_files": n_files, "n_demos": n_demos, "T": episode_length, "image_size": source_image_size}
+
+    def prepare_data(self) -> None:
+        if not (self.root / "manifest.json").is_file():
+            prepare_tiny_libero(self.root.parent, encoder=None, text_encoder=self.text_encoder, **self.synthetic)
+        if not (lc.text_dir(self.root, self.text_encoder) / "index.json").is_file():
+            write_text_cache(self.root, self.text_encoder, device="cpu")
+        if self.latents == "cached":
+            key = self.expected_encoder_identity()["key"]
+            if not (lc.latent_dir(self.root, self.encoder, key, self.precision) / "manifest.json").is_file():
+                write_latents(
+                    self.root, self.encoder, weights=self.encoder_weights, precision=self.precision, device="cpu",
+                    spec=self.spec, views=self.views, image_size=self.image_size,
+                )

@@ -1,7 +1,7 @@
 """InternVideo-like video-text pretraining: the video tower contrasted with frozen sentence embeddings of captions.
 
 A clip's embedding is the mean of its tower tokens (every 2-frame tubelet encoded on its own, as the frozen encoder
-does) through a linear projection; a caption's (``vjepa_wam.data.video_corpus.caption``: the gripper's motion, what
+does) through a linear projection; a caption's (``experiments.pretraining.corpus.caption``: the gripper's motion, what
 it ends over, the objects on the table) is the masked mean of a frozen text encoder's tokens (MiniLM, the
 project's ``minilm_l6``) through another projection.  Both are L2-normalized and trained with the symmetric
 InfoNCE loss of a batch (CLIP's, InternVideo's video-text stage), with a learned temperature.  Caption embeddings
@@ -21,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vjepa_wam.encoders.base import FrozenEncoder, TubeletEncoder
-from vjepa_wam.encoders.pretraining.base import PretrainObjective, trainable_encoder
+from experiments.pretraining.base import PretrainObjective, trainable_encoder
 
 
 class VideoTextObjective(PretrainObjective):

@@ -1,4 +1,4 @@
-"""data_prep.demo_gen writes the original LIBERO HDF5 layout, one file per instruction."""
+"""experiments.demo_gen writes the original LIBERO HDF5 layout, one file per instruction."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from data_prep.demo_gen import generate_demos, main
+from experiments.demo_gen import generate_demos, main
 from vjepa_wam.sim.demo import task_layout
 
 pytestmark = pytest.mark.integration  # scripted demonstrations in simulator worker processes
@@ -63,7 +63,7 @@ class _Recorder:
 
 
 def test_noise_perturbs_execution_but_labels_stay_the_experts():
-    from data_prep.demo_gen import _worker_env, record_demo
+    from experiments.demo_gen import _worker_env, record_demo
 
     env = _worker_env(("agentview",), 16, 80, False)  # this process's cached simulator (one GL context)
     clean = record_demo(env, seed=2)

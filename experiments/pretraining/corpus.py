@@ -1,9 +1,9 @@
-"""The encoder-pretraining corpus (``data_prep.video_corpus``): reading, random clips, captions, the probe split.
+"""The encoder-pretraining corpus (``experiments.video_corpus``): reading, random clips, captions, the probe split.
 
 ``load_split(root, "corpus" | "probe")`` checks every shard against the manifest's sha256 and returns its episodes
 (frames and meta).  :class:`ClipStream` draws endless random clips (``clip_frames`` stored frames, ``clip_stride``
 apart) from the corpus episodes, seeded, with the caption of each clip when asked; :class:`VideoCorpusDataModule`
-serves them to ``vjepa-wam fit`` (the encoder-pretraining stage, ``vjepa_wam.modules.EncoderPretraining``).
+serves them to ``vjepa-wam fit`` (the encoder-pretraining stage, ``experiments.pretraining.module.EncoderPretraining``).
 
 A caption says where the gripper goes during the clip and what the scene holds, from the simulator's positions
 (never seen by the encoder): ``"the gripper moves left and down, ending over the blue cube. on the table: blue,
@@ -36,7 +36,7 @@ MOVE_M, NEAR_M = 0.03, 0.08  # a displacement worth a word; the object the gripp
 
 @dataclass
 class CorpusEpisode:
-    """One stored episode: frames (F, H, W, 3) uint8 and its meta (``data_prep.video_corpus``)."""
+    """One stored episode: frames (F, H, W, 3) uint8 and its meta (``experiments.video_corpus``)."""
 
     frames_FHWC: np.ndarray
     meta: dict[str, Any]
@@ -47,12 +47,12 @@ def load_split(root: str | Path, split: str) -> list[CorpusEpisode]:
     root = Path(root)
     path = root / "manifest.json"
     if not path.is_file():
-        raise FileNotFoundError(f"{path} not found: write it with python -m data_prep.video_corpus --out {root}")
+        raise FileNotFoundError(f"{path} not found: write it with python -m experiments.video_corpus --out {root}")
     manifest = read_json(path)
     if not isinstance(manifest, dict) or manifest.get("format") != CORPUS_FORMAT:
         raise ValueError(
             f"{root}/manifest.json: format {manifest.get('format')!r}, expected {CORPUS_FORMAT!r} "
-            "(written by python -m data_prep.video_corpus)"
+            "(written by python -m experiments.video_corpus)"
         )
     if split not in SPLITS:
         raise ValueError(f"corpus split {split!r}: expected one of {SPLITS}")
@@ -60,11 +60,13 @@ def load_split(root: str | Path, split: str) -> list[CorpusEpisode]:
     for shard in manifest[split]:
         path = root / shard["file"]
         if not path.is_file():
-            raise FileNotFoundError(f"{path}: listed in {root}/manifest.json but missing; rerun data_prep.video_corpus")
+            raise FileNotFoundError(
+                f"{path}: listed in {root}/manifest.json but missing; rerun python -m experiments.video_corpus"
+            )
         if sha256_file(path) != shard["sha256"]:
             raise ValueError(
                 f"{path}: sha256 differs from {root}/manifest.json (a modified or partial shard); "
-                "delete it and rerun data_prep.video_corpus"
+                "delete it and rerun experiments.video_corpus"
             )
         for _, parts in iter_records(path, expected=shard["episodes"]):
             episodes.append(CorpusEpisode(npy_load(parts["frames.npy"]), json.loads(parts["meta.json"])))
@@ -141,7 +143,7 @@ class VideoCorpusDataModule(L.LightningDataModule):
     """Random corpus clips for encoder pretraining (an endless stream: bound the run with ``trainer.max_steps``).
 
     Args:
-        root: the corpus folder (``data_prep.video_corpus --out``).
+        root: the corpus folder (``experiments.video_corpus --out``).
         clip_frames: frames per clip (a multiple of 2 for video encoders; the VAE's ``1 + 2k``).
         clip_stride: stored frames between clip frames.
         batch_size: clips per batch.

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from tests.encoders.pretraining_corpus import frames_and_meta, write_corpus
-from vjepa_wam.data.video_corpus import ClipStream, caption, load_split
+from tests.experiments.pretraining_corpus import frames_and_meta, write_corpus
+from experiments.pretraining.corpus import ClipStream, caption, load_split
 from vjepa_wam.encoders import build_encoder, describe_encoders
 from vjepa_wam.encoders.pretrained import load_weights, register_recipe, save_weights
-from vjepa_wam.encoders.pretraining import build_objective
-from vjepa_wam.encoders.pretraining.jepa import hierarchy_layers, tube_mask
-from vjepa_wam.encoders.pretraining.probe import linear_probe
+from experiments.pretraining import build_objective
+from experiments.pretraining.jepa import hierarchy_layers, tube_mask
+from experiments.pretraining.probe import linear_probe
 
 
 @pytest.fixture(scope="module")
@@ -148,7 +148,7 @@ def test_the_linear_probe_reads_labels_the_frames_carry(corpus):
 
 @pytest.mark.integration
 def test_the_stage_resumes_within_its_time_budget_and_the_driver_probes(corpus, tmp_path):
-    from vjepa_wam import encoder_pretrain
+    from experiments import encoder_pretrain
 
     out = tmp_path / "out"
     (out / "corpus").parent.mkdir(parents=True)
@@ -166,7 +166,7 @@ def test_the_stage_resumes_within_its_time_budget_and_the_driver_probes(corpus, 
 
 
 def test_the_shipping_rule_averages_the_probe_splits():
-    from vjepa_wam.encoder_pretrain import beats
+    from experiments.encoder_pretrain import beats
 
     def probe(plain_cells, varied_cells, plain_cm, varied_cm):
         return {"plain": {"cell_accuracy": plain_cells, "gripper_rmse_cm": plain_cm},

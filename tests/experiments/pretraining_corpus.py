@@ -1,4 +1,4 @@
-"""A synthetic pretraining corpus in the exact layout of ``data_prep.video_corpus`` (shards, meta, manifest).
+"""A synthetic pretraining corpus in the exact layout of ``experiments.video_corpus`` (shards, meta, manifest).
 
 Frames carry a learnable signal: a bright square at the red cube's cell column and a grey level that follows the
 gripper's height, so a linear probe of any encoder can read the labels back, and shuffled labels cannot.

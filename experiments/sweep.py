@@ -10,11 +10,11 @@ and a re-run skips finished rows.  The Markdown table is rewritten from the CSV 
 * ``--scale paper``: ``configs/libero.yaml`` + ``configs/encoders/<name>.yaml`` with rollouts on LIBERO and
   LIBERO-Plus (needs the real weights under ``$VJEPA_WAM_WEIGHTS/<name>`` and GPUs).
 * ``--scale cpu`` / ``quick``: the encoders pretrained here (default), three seeds (quick: one, shorter), in
-  distribution and under the seven shift categories, with 95% intervals (``vjepa_wam.shift_sweep``;
+  distribution and under the seven shift categories, with 95% intervals (``experiments.shift_sweep``;
   ``benchmarks/results/encoder_sweep_cpu.json``).
 
-    python -m vjepa_wam.sweep encoders [--encoders a b ...] [--scale demo|paper|cpu|quick] [--max-steps N]
-    python -m vjepa_wam.sweep ablations [--scale demo|paper]
+    python -m experiments.sweep encoders [--encoders a b ...] [--scale demo|paper|cpu|quick] [--max-steps N]
+    python -m experiments.sweep ablations [--scale demo|paper]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from vjepa_wam.demo import ENCODER, REPO, eval_json, prepare_data, run, train_and_evaluate
+from experiments.demo import ENCODER, REPO, eval_json, prepare_data, run, train_and_evaluate
 from vjepa_wam.io import write_text_atomic
 
 ABLATIONS = {"full": "Full model", "context_only": "Context-only", "no_future_loss": "Future queries, no future loss"}
@@ -127,7 +127,7 @@ def sweep_encoders(args: argparse.Namespace) -> list[dict]:
     from vjepa_wam.encoders.registry import parameter_count
 
     if args.scale in ("cpu", "quick"):
-        from vjepa_wam import shift_sweep
+        from experiments import shift_sweep
 
         return shift_sweep.main(args)["rows"]
     names = args.encoders or tiny_encoders()
@@ -176,7 +176,7 @@ def sweep_ablations(args: argparse.Namespace) -> list[dict]:
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
-    ap = argparse.ArgumentParser(prog="python -m vjepa_wam.sweep", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__.split("\n")[0])
     ap.add_argument("kind", choices=["encoders", "ablations"], help="what to sweep")
     ap.add_argument("--encoders", nargs="*", default=None, help="registry names (default: one tiny per family)")
     ap.add_argument("--scale", choices=["demo", "paper", "cpu", "quick"], default="demo",
@@ -196,4 +196,4 @@ if __name__ == "__main__":
     try:
         main()
     except ValueError as exc:  # a bad input (stale demonstrations, an unknown encoder): one line, no traceback
-        sys.exit(f"python -m vjepa_wam.sweep: error: {exc}")
+        sys.exit(f"python -m experiments.sweep: error: {exc}")

@@ -14,7 +14,7 @@ Sensor noise and paraphrased instructions are never drawn: the corpus has no tex
 front view is rendered every ``FRAME_STRIDE`` env steps (``EPISODE_STEPS`` steps: 25 frames of 64 px), so clips at
 a stride of two stored frames have the demo's 4-step spacing (its clip offsets and its past frame).
 
-Each corpus episode stores what a caption needs (``vjepa_wam.encoders.pretraining.corpus.caption``): the gripper's
+Each corpus episode stores what a caption needs (``experiments.pretraining.corpus.caption``): the gripper's
 position per frame and each object's colour name and position per frame; the video-text objective trains on them.
 
 Probe episodes are the demo task's layout, start and scripted expert (with noise), in frames every 4 steps with the
@@ -26,7 +26,7 @@ Layout under ``--out`` (WebDataset tars: members ``<key>.frames.npy`` (F, H, W, 
 
     corpus-000000.tar ...  probe-000000.tar ...  probe_varied-000000.tar ...  manifest.json (shards with sha256)
 
-CLI: ``python -m data_prep.video_corpus --out results/pretrain/corpus --episodes 120 --probe-episodes 100``.
+CLI: ``python -m experiments.video_corpus --out results/pretrain/corpus --episodes 120 --probe-episodes 100``.
 Finished shards are kept (a rerun resumes); ``manifest.json`` is written last.
 """
 
@@ -302,7 +302,7 @@ def generate(
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m data_prep.video_corpus", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.video_corpus", description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--episodes", type=int, default=120, help="randomized corpus episodes")
     parser.add_argument("--probe-episodes", type=int, default=100, help="labeled demo-task episodes for probes")
@@ -320,4 +320,4 @@ if __name__ == "__main__":
     try:
         main()
     except ValueError as exc:
-        sys.exit(f"python -m data_prep.video_corpus: error: {exc}")
+        sys.exit(f"python -m experiments.video_corpus: error: {exc}")

@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from vjepa_wam import demo, sweep
+from experiments import demo, sweep
 
 pytestmark = pytest.mark.integration  # the demo pipeline and the sweep drivers, through subprocesses
 

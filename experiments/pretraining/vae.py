@@ -20,7 +20,7 @@ from typing import Any
 import torch
 
 from vjepa_wam.encoders.base import FrozenEncoder
-from vjepa_wam.encoders.pretraining.base import PretrainObjective
+from experiments.pretraining.base import PretrainObjective
 from vjepa_wam.encoders.registry import BUILD_SEED
 from vjepa_wam.encoders.wan import CONFIGS, WanVAEEncoder
 

@@ -20,7 +20,7 @@ LIBERO's own files which are upside down.  Demonstration seeds are ``seed, seed 
 ``vjepa_wam.sim.demo.EVAL_SEED_OFFSET``, so no evaluation scene is a training scene.  Episodes whose expert
 fails are not written (the summary counts them).
 
-CLI: ``python -m data_prep.demo_gen --out data/demo/raw --episodes 100 --seed 0 --workers 2``.
+CLI: ``python -m experiments.demo_gen --out data/demo/raw --episodes 100 --seed 0 --workers 2``.
 """
 
 from __future__ import annotations
@@ -198,7 +198,7 @@ def generate_demos(
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(prog="python -m data_prep.demo_gen", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m experiments.demo_gen", description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="output folder for the HDF5 files")
     parser.add_argument("--episodes", type=int, default=100, help="expert attempts (one seed each)")
     parser.add_argument("--seed", type=int, default=0, help="first seed")

@@ -1,6 +1,6 @@
 """Linear probes of a frozen encoder on the demo task: which cell each cube is in, and where the gripper is.
 
-The probe split of the pretraining corpus (``data_prep.video_corpus``: unshifted demo-task episodes of their own
+The probe split of the pretraining corpus (``experiments.video_corpus``: unshifted demo-task episodes of their own
 seeds) gives (past, current) frame pairs 4 env steps apart, the policy's context tubelet.  Features: the encoder's
 context call on the pair (``encode_context``), every token flattened (a probe must see where things are), then
 standardized with the training split's statistics.  Closed-form ridge regression with the penalty chosen by
@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from vjepa_wam.data.video_corpus import CorpusEpisode
+from experiments.pretraining.corpus import CorpusEpisode
 from vjepa_wam.encoders.base import FrozenEncoder
 
 ALPHAS = tuple(10.0**k for k in range(-1, 6))

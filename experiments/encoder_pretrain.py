@@ -1,12 +1,12 @@
 """``make encoder-pretrain``: tiny encoders pretrained by their families' objectives on one simulator video corpus.
 
-1. The corpus (``python -m data_prep.video_corpus``: randomized scenes and motions, plus the labeled probe split),
+1. The corpus (``python -m experiments.video_corpus``: randomized scenes and motions, plus the labeled probe split),
    unless ``<corpus>/manifest.json`` exists.
 2. Per recipe ``configs/encoder_pretrain/<base>.yaml`` (default: all): ``vjepa-wam fit``, resumed from
    ``<out>/<base>/last.ckpt`` and bounded by its ``TimeBudget`` (``--minutes``); a finished run (budget spent or
    ``max_steps`` reached) is not run again.  Then the trained encoder is exported to ``<out>/<base>/<name>.safetensors``
    (``<name>`` = ``<base>_sim``).
-3. Linear probes (``vjepa_wam.encoders.pretraining.probe``: each cube's cell, the gripper's position) of the export
+3. Linear probes (``experiments.pretraining.probe``: each cube's cell, the gripper's position) of the export
    and of its random twin (the base entry: the seeded init the training started from), on both probe splits: the
    task as it looks (``plain``) and with the corpus's randomized look (``varied``).
 4. With ``--ship``, an export whose probe beats its twin's (averaged over the two splits, a higher cell accuracy
@@ -17,7 +17,7 @@
 Results go to ``benchmarks/results/encoder_pretraining.json`` (one row per encoder, rewritten after each).  Torch
 runs ``--threads`` intra-op threads (1 by default: on a shared 2-core machine two threads are slower).
 
-    python -m vjepa_wam.encoder_pretrain [--encoders vjepa2_1_tiny_p16 ...] [--minutes 15] [--ship]
+    python -m experiments.encoder_pretrain [--encoders vjepa2_1_tiny_p16 ...] [--minutes 15] [--ship]
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from typing import Any
 
 import yaml
 
-from vjepa_wam.demo import REPO, _bin, run
+from experiments.demo import REPO, _bin, run
 from vjepa_wam.io import write_json_atomic
 
 CONFIGS = REPO / "configs" / "encoder_pretrain"
@@ -91,7 +91,7 @@ def train(base: str, config: Path, out: Path, seconds: float, threads: int, log:
 def export(base: str, checkpoint: Path) -> tuple[Any, Path, str]:
     """The trained encoder, renamed ``<base>_sim``, written next to its checkpoint; returns (encoder, path, sha256)."""
     from vjepa_wam.encoders.pretrained import save_weights
-    from vjepa_wam.modules.encoder_pretraining import EncoderPretraining
+    from experiments.pretraining.module import EncoderPretraining
 
     encoder = EncoderPretraining.exported_encoder(checkpoint)
     encoder.name = base + SUFFIX
@@ -134,7 +134,7 @@ def recipe_of(base: str, config: Path, checkpoint: Path, sha256: str, row: dict[
 
 
 def probes(encoder: Any, splits: dict[str, list]) -> dict[str, dict[str, float]]:
-    from vjepa_wam.encoders.pretraining.probe import linear_probe
+    from experiments.pretraining.probe import linear_probe
 
     return {name: linear_probe(encoder, episodes) for name, episodes in splits.items()}
 
@@ -168,7 +168,7 @@ def pretrain_one(base: str, config: Path, args: argparse.Namespace, probe_episod
 
 
 def main(argv: Sequence[str] | None = None) -> list[dict]:
-    ap = argparse.ArgumentParser(prog="python -m vjepa_wam.encoder_pretrain", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.encoder_pretrain", description=__doc__.split("\n")[0])
     ap.add_argument("--encoders", nargs="*", default=None, help=f"base encoders (default: all of {CONFIGS.name}/)")
     ap.add_argument("--minutes", type=float, default=15.0, help="training wall-time budget per encoder")
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads of the training runs")
@@ -187,7 +187,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             [
                 sys.executable,
                 "-m",
-                "data_prep.video_corpus",
+                "experiments.video_corpus",
                 "--out",
                 str(corpus),
                 "--episodes",
@@ -195,7 +195,7 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
             ],
             log,
         )
-    from vjepa_wam.data.video_corpus import load_split
+    from experiments.pretraining.corpus import load_split
 
     probe_episodes = {name: load_split(corpus, split) for name, split in PROBE_SPLITS.items()}
     results = REPO / args.results
@@ -221,4 +221,4 @@ if __name__ == "__main__":
     try:
         main()
     except ValueError as exc:
-        sys.exit(f"python -m vjepa_wam.encoder_pretrain: error: {exc}")
+        sys.exit(f"python -m experiments.encoder_pretrain: error: {exc}")

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from vjepa_wam import shift_sweep
+from experiments import shift_sweep
 from vjepa_wam.sim.shift import CATEGORIES
 
 

@@ -1,8 +1,8 @@
 """The encoder-pretraining stage: one family's objective on the simulator video corpus, under Lightning.
 
 ``vjepa-wam fit --config configs/encoder_pretrain/<encoder>.yaml`` trains a tiny registry encoder by its family's
-objective (``vjepa_wam.encoders.pretraining``) on random clips of the corpus (``vjepa_wam.data.video_corpus``);
-``python -m vjepa_wam.encoder_pretrain`` drives all of them, exports the encoders and probes them.
+objective (``experiments.pretraining``) on random clips of the corpus (``experiments.pretraining.corpus``);
+``python -m experiments.encoder_pretrain`` drives all of them, exports the encoders and probes them.
 
 A run is bounded in time by ``vjepa_wam.callbacks.TimeBudget`` (which also checkpoints it for resuming), and every
 schedule follows the share of the run done, ``progress``: the spent share of that budget (or of
@@ -19,7 +19,7 @@ from typing import Any
 import lightning as L
 import torch
 
-from vjepa_wam.encoders.pretraining import OBJECTIVES, build_objective
+from experiments.pretraining import OBJECTIVES, build_objective
 from vjepa_wam.modules.base import CKPT_KEY, warmup_cosine
 from vjepa_wam.settings import Free, OneOf, Range, check_settings
 
@@ -28,7 +28,7 @@ class EncoderPretraining(L.LightningModule):
     """Trains one encoder by one pretraining objective.
 
     Args:
-        objective: ``jepa``, ``dino``, ``vae`` or ``video_text`` (``vjepa_wam.encoders.pretraining.OBJECTIVES``).
+        objective: ``jepa``, ``dino``, ``vae`` or ``video_text`` (``experiments.pretraining.OBJECTIVES``).
         encoder: registry name of the tiny encoder trained (its seeded random init is the starting point).
         options: the objective's own arguments (see its class).
         lr: AdamW peak learning rate.

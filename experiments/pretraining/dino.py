@@ -29,7 +29,7 @@ from torch import nn
 
 from vjepa_wam.encoders.base import FrozenEncoder
 from vjepa_wam.encoders.dino import DinoEncoder
-from vjepa_wam.encoders.pretraining.base import PretrainObjective, ema_copy, ema_update, momentum_at, trainable_encoder
+from experiments.pretraining.base import PretrainObjective, ema_copy, ema_update, momentum_at, trainable_encoder
 
 
 class DINOHead(nn.Module):

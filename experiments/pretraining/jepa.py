@@ -33,7 +33,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from vjepa_wam.encoders.base import FrozenEncoder
-from vjepa_wam.encoders.pretraining.base import PretrainObjective, ema_copy, ema_update, momentum_at, trainable_encoder
+from experiments.pretraining.base import PretrainObjective, ema_copy, ema_update, momentum_at, trainable_encoder
 from vjepa_wam.encoders.vjepa import Block, VJEPAArch, VJEPAEncoder, VJEPAViT
 from vjepa_wam.nn.rope import grid_coords
 

@@ -1,6 +1,6 @@
 """``make demo``: the embedded default end to end, with the project's own commands.
 
-1. scripted-expert demonstrations in the demo task (``python -m data_prep.demo_gen``, original LIBERO HDF5 layout);
+1. scripted-expert demonstrations in the demo task (``python -m experiments.demo_gen``, original LIBERO HDF5 layout);
 2. ``vjepa-wam-prep libero-hdf5`` -> shards, ``stats``, ``text --text-encoder minilm_l6``, ``latents`` of the frozen
    tiny V-JEPA 2.1-architecture encoder (``vjepa2_1_tiny_p16``: 16 px patches, 4 x 4 tokens per frame);
 3. ``vjepa-wam fit --config configs/demo.yaml``;
@@ -15,7 +15,7 @@ instead (``make demo-shift``): the unshifted episodes and the same scenes under 
 distribution shift at three levels (``vjepa_wam.sim.shift``; 4 episodes per instruction and level by default), written
 to ``eval_shift.json`` with a ``shift`` table (per category and level, pooled, next to the unshifted rate).
 
-    python -m vjepa_wam.demo [--blind] [--shift] [--episodes 450] [--max-steps 2200] [--eval-episodes 12]
+    python -m experiments.demo [--blind] [--shift] [--episodes 450] [--max-steps 2200] [--eval-episodes 12]
 """
 
 from __future__ import annotations
@@ -68,7 +68,7 @@ def prepare_data(data_root: Path, raw: Path, episodes: int, log: list[dict], enc
     if (raw / "demo_gen.json").is_file():
         check_task_layout(raw / "demo_gen.json", data_root)
     else:
-        run([sys.executable, "-m", "data_prep.demo_gen", "--out", str(raw), "--episodes", str(episodes),
+        run([sys.executable, "-m", "experiments.demo_gen", "--out", str(raw), "--episodes", str(episodes),
              "--workers", "2", "--noise", EXPERT_NOISE], log)
     convert_and_encode(data_root, raw, log, encoder, ("agentview_rgb",), CLIP_OFFSETS, CHUNK, image_size)
 
@@ -176,7 +176,7 @@ def eval_json(results: dict, seconds: float) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m vjepa_wam.demo", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m experiments.demo", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="output folder (default results/demo, results/demo_blind)")
     ap.add_argument("--data", default="results/demo/data", help="converted dataset root (shared with --blind)")
     ap.add_argument("--episodes", type=int, default=EPISODES, help="expert demonstrations to generate")
@@ -215,4 +215,4 @@ if __name__ == "__main__":
     try:
         main()
     except ValueError as exc:  # a bad input (stale demonstrations, a bad flag value): one line, no traceback
-        sys.exit(f"python -m vjepa_wam.demo: error: {exc}")
+        sys.exit(f"python -m experiments.demo: error: {exc}")

@@ -8,8 +8,8 @@ import json
 
 import numpy as np
 
-from data_prep import video_corpus
-from vjepa_wam.data.video_corpus import caption, load_split
+from experiments import video_corpus
+from experiments.pretraining.corpus import caption, load_split
 from vjepa_wam.sim.demo import CELL_Y, ROW_X, TARGETS
 
 

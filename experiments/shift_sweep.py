@@ -239,7 +239,7 @@ def sweep(
 
 def demo_run(encoder: str, seed: int, plan: Scale, run_dir: Path, data_root: Path) -> list[dict]:
     """One matched run: the encoder's latents, fit, validate on demo_shift; returns the episode records."""
-    from vjepa_wam.demo import EPISODES, prepare_data, train_and_evaluate
+    from experiments.demo import EPISODES, prepare_data, train_and_evaluate
 
     log: list[dict] = []
     with claimed(data_root.parent / ".prepare.lock", wait=True):  # one worker at a time writes the shared data
@@ -260,8 +260,8 @@ def demo_run(encoder: str, seed: int, plan: Scale, run_dir: Path, data_root: Pat
 
 
 def main(args: argparse.Namespace) -> dict[str, Any]:
-    """``python -m vjepa_wam.sweep encoders --scale cpu|quick``: the pretrained encoders by default."""
-    from vjepa_wam.demo import REPO
+    """``python -m experiments.sweep encoders --scale cpu|quick``: the pretrained encoders by default."""
+    from experiments.demo import REPO
     from vjepa_wam.encoders import describe_encoders, encoder_entry
 
     if args.workers < 1:
@@ -293,7 +293,7 @@ def run_workers(args: argparse.Namespace, encoders: Sequence[str]) -> None:
     threads; returns when all have stopped (the caller then reports, or runs what a failed worker left)."""
     threads = str(max(1, (os.cpu_count() or 1) // args.workers))
     env = {**os.environ, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads, "LP_NUM_THREADS": threads}
-    cmd = [sys.executable, "-m", "vjepa_wam.sweep", "encoders", "--scale", args.scale, "--encoders", *encoders,
+    cmd = [sys.executable, "-m", "experiments.sweep", "encoders", "--scale", args.scale, "--encoders", *encoders,
            "--out", args.out, "--data", args.data, "--workers", "1"]
     cmd += ["--results", args.results] if args.results else []
     workers = []
