@@ -34,6 +34,7 @@ import yaml
 
 from benchmarks.common import RESULTS, machine, write_json
 from vjepa_wam.control import ControlConfig
+from vjepa_wam.io import write_text_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "control.md"
@@ -180,9 +181,7 @@ def write_docs_table(text: str, header: str) -> None:
     if not pattern.search(page):
         raise ValueError(f"{DOCS} has no {TABLE_BEGIN} ... {TABLE_END} block to rewrite")
     block = f"{TABLE_BEGIN}\n{header}\n\n{text}\n{TABLE_END}"
-    tmp = DOCS.with_suffix(".md.tmp")
-    tmp.write_text(pattern.sub(lambda _: block, page))
-    tmp.replace(DOCS)
+    write_text_atomic(DOCS, pattern.sub(lambda _: block, page))
 
 
 def main(argv: Sequence[str] | None = None) -> dict:

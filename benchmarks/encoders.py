@@ -23,7 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
-from vjepa_wam.encoders import build_encoder, encoder_entry, list_encoders, parameter_count  # noqa: E402
+from vjepa_wam.encoders import build_encoder, encoder_entry, parameter_count, tiny_encoders  # noqa: E402
 
 CLIP = {"batch": 4, "views": 2, "frames": 10, "side": 64}
 
@@ -45,7 +45,7 @@ def run(repeats: int) -> dict:
     c = CLIP
     clip = torch.randint(0, 256, (c["batch"], c["views"], c["frames"], 3, c["side"], c["side"]), generator=g)
     clip = clip.to(torch.uint8)
-    encoders = {n: build_encoder(n) for n in list_encoders() if n.endswith("_tiny")}
+    encoders = {n: build_encoder(n) for n in tiny_encoders()}
     for enc in encoders.values():  # one untimed pass over all: lazy library and thread-pool start-up
         enc.encode_targets(clip)
     results, load_before = {}, os.getloadavg()[0]

@@ -47,6 +47,7 @@ from benchmarks.flops import (
 )
 from benchmarks.setup import CONFIGS, CPU, REFERENCE, build_setup
 from vjepa_wam.models.inference import DTYPES, FastPolicyCore, InferenceOptions
+from vjepa_wam.io import write_text_atomic
 
 
 @dataclass(frozen=True)
@@ -168,7 +169,7 @@ def worker(args: argparse.Namespace) -> None:
         except Exception as err:  # noqa: BLE001 -- one failing variant (e.g. compile) must not hide the rest
             out["variants"][name] = {"error": f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"}
         print(f"  [{os.getpid()}] {name}: {_short(out['variants'][name])}", file=sys.stderr, flush=True)
-        Path(args.result).write_text(json.dumps(out))  # after every variant: a killed worker keeps its results
+        write_text_atomic(args.result, json.dumps(out))  # after every variant: a killed worker keeps its results
 
 
 def _short(r: dict) -> str:

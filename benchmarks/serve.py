@@ -37,6 +37,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
+from vjepa_wam.io import atomic_path, write_text_atomic  # noqa: E402
 from vjepa_wam.policy import WAMPolicy  # noqa: E402
 from vjepa_wam.serve.protocol import packb, unpackb  # noqa: E402
 from vjepa_wam.sim.base import PolicyRequest  # noqa: E402
@@ -72,8 +73,9 @@ def synthetic_export(out: Path, name: str) -> Path:
         training={"stage": "random init (latency only)"},
     )  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
-    save_file({k: v.contiguous() for k, v in config.build_model().state_dict().items()}, str(out / WEIGHTS))
-    (out / CONFIG).write_text(json.dumps(config.to_dict()))
+    with atomic_path(out / WEIGHTS) as tmp:
+        save_file({k: v.contiguous() for k, v in config.build_model().state_dict().items()}, str(tmp))
+    write_text_atomic(out / CONFIG, json.dumps(config.to_dict()))
     write_manifest(out)
     return out
 

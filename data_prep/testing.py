@@ -34,7 +34,7 @@ from data_prep.latents import write_latents
 from data_prep.text import write_text_cache
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.datamodules import WAMDataModule
-from vjepa_wam.io import write_video
+from vjepa_wam.io import atomic_path, save_torch_atomic, write_bytes_atomic, write_text_atomic, write_video
 from vjepa_wam.settings import POSITIVE_INT, check_settings
 
 # codec -> (PyAV encoder, pixel format, encoder options)
@@ -107,7 +107,7 @@ def write_libero_hdf5(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
-    with h5py.File(path, "w") as f:
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         if not regenerated:
             problem = {
@@ -261,6 +261,13 @@ def _to_arrow(cols: dict):
     return pa.table(arrays)
 
 
+def _write_parquet(table, path: Path) -> None:
+    import pyarrow.parquet as pq
+
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp)
+
+
 def _concat_tables(tables: list[dict]) -> dict:
     return {k: np.concatenate([t[k] for t in tables]) for k in tables[0]}
 
@@ -279,9 +286,9 @@ def _write_meta_common(root: Path, spec: LeRobotSpec, extra: dict) -> None:
         **extra,
     }
     (root / "meta").mkdir(parents=True, exist_ok=True)
-    (root / "meta" / "info.json").write_text(json.dumps(info, indent=4))
+    write_text_atomic(root / "meta" / "info.json", json.dumps(info, indent=4))
     if spec.modality is not None:
-        (root / "meta" / "modality.json").write_text(json.dumps(spec.modality, indent=4))
+        write_text_atomic(root / "meta" / "modality.json", json.dumps(spec.modality, indent=4))
 
 
 def _frames_for(spec: LeRobotSpec, ep: int) -> dict[str, np.ndarray]:
@@ -292,7 +299,6 @@ def _frames_for(spec: LeRobotSpec, ep: int) -> dict[str, np.ndarray]:
 
 
 def _write_v21(root: Path, spec: LeRobotSpec) -> None:
-    import pyarrow.parquet as pq
 
     _write_meta_common(
         root,
@@ -305,7 +311,7 @@ def _write_v21(root: Path, spec: LeRobotSpec) -> None:
         },
     )
     tasks = [{"task_index": i, "task": t} for i, t in enumerate(spec.instructions)]
-    (root / "meta" / "tasks.jsonl").write_text("".join(json.dumps(t) + "\n" for t in tasks))
+    write_text_atomic(root / "meta" / "tasks.jsonl", "".join(json.dumps(t) + "\n" for t in tasks))
     lines, start = [], 0
     for ep in range(spec.n_episodes):
         task = ep % len(spec.instructions)
@@ -316,15 +322,14 @@ def _write_v21(root: Path, spec: LeRobotSpec) -> None:
         start += spec.lengths[ep]
         data_path = root / f"data/chunk-000/episode_{ep:06d}.parquet"
         data_path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(_to_arrow(cols), data_path)
+        _write_parquet(_to_arrow(cols), data_path)
         for key, frames in _frames_for(spec, ep).items():
             _write_preset_video(root / f"videos/chunk-000/{key}/episode_{ep:06d}.mp4", frames, spec.fps, spec.codec)
-    (root / "meta" / "episodes.jsonl").write_text("".join(lines))
+    write_text_atomic(root / "meta" / "episodes.jsonl", "".join(lines))
 
 
 def _write_v30_tasks(root: Path, spec: LeRobotSpec) -> None:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     # pandas' layout for DataFrame({"task_index": ...}, index=tasks): the index is a stored column
     pandas_meta = {"index_columns": ["__index_level_0__"], "columns": []}
@@ -334,14 +339,13 @@ def _write_v30_tasks(root: Path, spec: LeRobotSpec) -> None:
             "__index_level_0__": pa.array(list(spec.instructions)),
         }
     )
-    pq.write_table(
+    _write_parquet(
         tasks.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()}), root / "meta/tasks.parquet"
     )
 
 
 def _write_v30_file(root: Path, spec: LeRobotSpec, file_index: int, start: int, rows: dict) -> int:
     """One data parquet + one MP4 per camera holding several episodes; appends their metadata rows."""
-    import pyarrow.parquet as pq
 
     first = file_index * spec.episodes_per_file
     tables, video_frames, t_offset = [], {k: [] for k in spec.image_keys}, 0
@@ -365,7 +369,7 @@ def _write_v30_file(root: Path, spec: LeRobotSpec, file_index: int, start: int, 
             rows.setdefault(k, []).append(v)
     data_path = root / f"data/chunk-000/file-{file_index:03d}.parquet"
     data_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(_to_arrow(_concat_tables(tables)), data_path)
+    _write_parquet(_to_arrow(_concat_tables(tables)), data_path)
     for key, frames in video_frames.items():
         video = root / f"videos/{key}/chunk-000/file-{file_index:03d}.mp4"
         _write_preset_video(video, np.concatenate(frames), spec.fps, spec.codec)
@@ -374,7 +378,6 @@ def _write_v30_file(root: Path, spec: LeRobotSpec, file_index: int, start: int, 
 
 def _write_v30(root: Path, spec: LeRobotSpec) -> None:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     _write_meta_common(
         root,
@@ -393,7 +396,7 @@ def _write_v30(root: Path, spec: LeRobotSpec) -> None:
         start = _write_v30_file(root, spec, file_index, start, rows)
     ep_path = root / "meta/episodes/chunk-000/file-000.parquet"
     ep_path.parent.mkdir(parents=True, exist_ok=True)
-    pq.write_table(pa.table(rows), ep_path)
+    _write_parquet(pa.table(rows), ep_path)
 
 
 def write_lerobot_dataset(root: str | Path, spec: LeRobotSpec | None = None) -> Path:
@@ -460,8 +463,7 @@ def write_encoder_weights(path: str | Path, encoder: str = "vjepa2_1_tiny", seed
         state[name + "_renamed"] = state.pop(name)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save({key: state}, path)
-    return path
+    return save_torch_atomic({key: state}, path)
 
 
 # -- damaged shards -----------------------------------------------------------------------------------------
@@ -470,19 +472,14 @@ def flip_bit(path: str | Path, fraction: float = 0.5) -> None:
     path = Path(path)
     data = bytearray(path.read_bytes())
     data[int(len(data) * fraction)] ^= 0x10
-    path.write_bytes(bytes(data))
+    write_bytes_atomic(path, bytes(data))
 
 
 def write_foreign_tar(path: str | Path) -> None:
     """A tar of other files (a README and an image) where a shard should be."""
-    import io
-    import tarfile
+    from vjepa_wam.data.shards import write_tar_atomic
 
-    with tarfile.open(path, "w") as tar:
-        for name, data in (("readme.txt", b"not a shard\n"), ("image.png", b"\x89PNG" + bytes(64))):
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
+    write_tar_atomic(path, [("readme.txt", b"not a shard\n"), ("image.png", b"\x89PNG" + bytes(64))])
 
 
 def relist_shard(root: str | Path, shard_path: str) -> None:
@@ -494,7 +491,7 @@ def relist_shard(root: str | Path, shard_path: str) -> None:
     for shard in manifest["shards"]:
         if shard["path"] == shard_path:
             shard["sha256"], shard["bytes"] = sha256_file(root / shard_path), (root / shard_path).stat().st_size
-    (root / "manifest.json").write_text(json.dumps(manifest))
+    write_text_atomic(root / "manifest.json", json.dumps(manifest))
 
 
 class TinySyntheticDataModule(WAMDataModule):

@@ -35,7 +35,7 @@ from typing import Any
 import yaml
 
 from experiments.demo import REPO, _bin, run
-from vjepa_wam.io import write_json_atomic
+from vjepa_wam.io import atomic_path, write_json_atomic
 
 CONFIGS = REPO / "configs" / "encoder_pretrain"
 RESULTS = REPO / "benchmarks" / "results" / "encoder_pretraining.json"
@@ -160,7 +160,8 @@ def pretrain_one(base: str, config: Path, args: argparse.Namespace, probe_episod
     row["shipped"] = bool(args.ship and row["beats_random_twin"])
     if row["shipped"]:
         WEIGHTS_DIR.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(weights, WEIGHTS_DIR / weights.name)
+        with atomic_path(WEIGHTS_DIR / weights.name) as tmp:
+            shutil.copyfile(weights, tmp)
         write_json_atomic(
             WEIGHTS_DIR / f"{base + SUFFIX}.json", recipe_of(base, config, checkpoint, sha256, row, out / "corpus")
         )

@@ -255,7 +255,7 @@ def demo_run(encoder: str, seed: int, plan: Scale, run_dir: Path, data_root: Pat
         str(min(25, plan.max_steps)),
     ]
     results = train_and_evaluate(data_root, run_dir, log, overrides, plan.max_steps, plan.episodes, "demo_shift")
-    (run_dir / "steps.json").write_text(json.dumps(log, indent=1) + "\n")
+    write_text_atomic(run_dir / "steps.json", json.dumps(log, indent=1) + "\n")
     return results["records"]
 
 

@@ -38,17 +38,6 @@ ABLATION_COLUMNS = ["configuration", "future_queries", "future_loss", "success_d
                     "final_future_loss", "train_seconds"]
 
 
-def tiny_encoders() -> list[str]:
-    """One tiny variant per registered family."""
-    from vjepa_wam.encoders import encoder_entry, list_encoders
-
-    by_family: dict[str, str] = {}
-    for name in list_encoders():
-        if name.endswith("_tiny"):
-            by_family.setdefault(encoder_entry(name).family, name)
-    return sorted(by_family.values())
-
-
 def read_rows(path: Path) -> list[dict]:
     return list(csv.DictReader(path.open())) if path.is_file() else []
 
@@ -123,7 +112,7 @@ def paper_run(out: Path, fragments: list[str], encoder: str) -> dict:
 
 
 def sweep_encoders(args: argparse.Namespace) -> list[dict]:
-    from vjepa_wam.encoders import build_encoder, encoder_entry
+    from vjepa_wam.encoders import build_encoder, encoder_entry, tiny_encoders
     from vjepa_wam.encoders.registry import parameter_count
 
     if args.scale in ("cpu", "quick"):

@@ -5,12 +5,21 @@ from __future__ import annotations
 import io
 import json
 import os
+import pickle
 
 import numpy as np
 import pytest
 
 from vjepa_wam.data.shards import Mp4Codec
-from vjepa_wam.io import atomic_path, write_bytes_atomic, write_json_atomic, write_text_atomic, write_video
+from vjepa_wam.io import (
+    append_jsonl,
+    atomic_path,
+    save_torch_atomic,
+    write_bytes_atomic,
+    write_json_atomic,
+    write_text_atomic,
+    write_video,
+)
 
 
 def test_json_is_sorted_and_newline_terminated_and_replaces_the_old_file(tmp_path):
@@ -36,6 +45,26 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
     with pytest.raises(TypeError):
         write_json_atomic(path, {"not serializable": object()})
     assert path.read_text() == "complete" and sorted(tmp_path.iterdir()) == [path]
+
+
+def test_torch_save_is_atomic_and_creates_its_folder(tmp_path):
+    import torch
+
+    path = tmp_path / "deep" / "entry.pt"
+    assert save_torch_atomic({"w": torch.arange(3)}, path) == path
+    assert torch.equal(torch.load(path, weights_only=True)["w"], torch.arange(3))
+    # a local lambda does not pickle (PicklingError or AttributeError by Python version): the old file stays
+    with pytest.raises((pickle.PicklingError, AttributeError)):
+        save_torch_atomic({"f": lambda: 0}, path)
+    assert torch.equal(torch.load(path, weights_only=True)["w"], torch.arange(3))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["entry.pt"]
+
+
+def test_appended_records_are_one_sorted_line_each(tmp_path):
+    path = tmp_path / "log.jsonl"
+    append_jsonl(path, {"b": 1, "a": 0})
+    append_jsonl(path, {"c": [1]})
+    assert path.read_text() == '{"a": 0, "b": 1}\n{"c": [1]}\n'
 
 
 def test_video_to_a_path_and_to_memory_decode_to_the_frames(tmp_path):

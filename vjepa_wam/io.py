@@ -5,10 +5,10 @@ Every file the project writes in place goes through :func:`atomic_path` (or the 
 file: the temporary file lives in the target's directory (the rename stays on one file system, hence atomic),
 carries the writer's pid (two processes writing the same file never share a temporary file), is flushed to disk
 before the rename and removed when the write fails.  :func:`write_video` is the one MP4 encoder (episode shards,
-rollout videos, synthetic LeRobot datasets); :func:`sha256_file` the one streamed file hash.  Reading:
-:func:`read_json` is the one JSON reader of the files a user points us at (manifests, stats, indexes), and
-:class:`DataError` the error for a file that is not what it claims to be.  This module imports nothing else of
-``vjepa_wam``.
+rollout videos, synthetic LeRobot datasets); :func:`append_jsonl` the one appending writer (the resumable record
+logs); :func:`sha256_file` the one streamed file hash.  Reading: :func:`read_json` is the one JSON reader of the
+files a user points us at (manifests, stats, indexes), and :class:`DataError` the error for a file that is not what
+it claims to be.  This module imports nothing else of ``vjepa_wam``.
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
@@ -82,6 +82,15 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(text)
     return Path(path)
+
+
+def append_jsonl(path: str | Path, record: Mapping[str, Any]) -> None:
+    """One JSON line (sorted keys) appended to ``path`` and fsynced: the resumable record logs, where a crash can
+    leave at most a torn last line (no newline), which their readers cut off."""
+    with open(path, "a") as handle:
+        handle.write(json.dumps(dict(record), sort_keys=True) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
 
 
 def write_json_atomic(path: str | Path, obj: Any, indent: int = 1, sort_keys: bool = True) -> Path:

@@ -21,19 +21,19 @@ import importlib
 
 from experiments.pretraining.base import PretrainObjective
 
-OBJECTIVES = {
-    "jepa": "experiments.pretraining.jepa:JEPAObjective",
-    "dino": "experiments.pretraining.dino:DINOObjective",
-    "vae": "experiments.pretraining.vae:VAEObjective",
-    "video_text": "experiments.pretraining.contrastive:VideoTextObjective",
-}
+from vjepa_wam.registry import Registry
+
+#: objective name -> ``module:Class`` (imported when built)
+OBJECTIVES: Registry[str] = Registry("pretraining objective")
+OBJECTIVES.register("jepa", "experiments.pretraining.jepa:JEPAObjective")
+OBJECTIVES.register("dino", "experiments.pretraining.dino:DINOObjective")
+OBJECTIVES.register("vae", "experiments.pretraining.vae:VAEObjective")
+OBJECTIVES.register("video_text", "experiments.pretraining.contrastive:VideoTextObjective")
 
 
 def build_objective(kind: str, encoder: str, **options: object) -> PretrainObjective:
     """The objective ``kind`` (one of :data:`OBJECTIVES`) training registry encoder ``encoder``."""
-    if kind not in OBJECTIVES:
-        raise ValueError(f"unknown pretraining objective {kind!r}; expected one of {sorted(OBJECTIVES)}")
-    module, _, attr = OBJECTIVES[kind].partition(":")
+    module, _, attr = OBJECTIVES.get(kind).partition(":")
     return getattr(importlib.import_module(module), attr)(encoder, **options)
 
 

@@ -39,7 +39,7 @@ class EncoderPretraining(L.LightningModule):
 
     stage = "encoder_pretraining"
     SETTINGS = {
-        "objective": OneOf(tuple(OBJECTIVES)),
+        "objective": OneOf(tuple(OBJECTIVES.names())),
         "encoder": Free("a tiny registry encoder: the registry refuses an unknown name"),
         "options": Free("the objective's own arguments: its class refuses an unknown one"),
         "lr": Range(lo=0, lo_open=True, why="AdamW peak learning rate"),

@@ -86,6 +86,18 @@ def test_duplicate_registration_raises():
         register_encoder(encoder_entry("vjepa2_1_tiny"))
 
 
+def test_tiny_variants_are_tagged_and_one_per_family_is_swept():
+    from vjepa_wam.encoders import tiny_encoders
+
+    names = tiny_encoders()
+    assert "vjepa2_1_tiny" in names and "dinov2_tiny" in names and len(names) >= 7
+    entries = [encoder_entry(n) for n in names]
+    assert all(e.tiny and not e.pretrained for e in entries)
+    assert len({e.family for e in entries}) == len(names)  # one per family
+    assert encoder_entry("vjepa2_1_tiny_p16").tiny and not encoder_entry("vjepa2_1_vitl16").tiny
+    assert "vjepa2_1_tiny_p16" not in names  # the family's first tiny variant by name is the one swept
+
+
 def test_unknown_name_lists_the_closest_names():
     with pytest.raises(ValueError, match="vjepa2_1_vitl16") as err:
         encoder_entry("vjepa21_vitl16")

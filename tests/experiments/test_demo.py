@@ -96,9 +96,6 @@ def test_encoder_sweep_writes_both_tables_and_resumes(demo_data, tmp_path):
     assert (tmp_path / "encoder_sweep.csv").stat().st_mtime == mtime
 
 
-def test_tiny_encoder_list_has_one_entry_per_family():
-    names = sweep.tiny_encoders()
-    assert "vjepa2_1_tiny" in names and "dinov2_tiny" in names and len(names) >= 7
 
 
 def test_an_interrupted_fit_is_resumed_not_taken_as_trained(tmp_path, monkeypatch):

@@ -14,6 +14,7 @@ from vjepa_wam.encoders.registry import (
     list_encoders,
     parameter_count,
     register_encoder,
+    tiny_encoders,
 )
 
 __all__ = [
@@ -27,4 +28,5 @@ __all__ = [
     "list_encoders",
     "parameter_count",
     "register_encoder",
+    "tiny_encoders",
 ]

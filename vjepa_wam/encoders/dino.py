@@ -144,4 +144,6 @@ _ENTRIES = (
 
 for _name, _family, _arch, _res, _patch, _dim, _prefix, _fmt, _desc in _ENTRIES:
     _contract = PreprocessContract(_res, IMAGENET_MEAN, IMAGENET_STD, _patch, 2, (1,), _dim, _prefix)
-    register_encoder(EncoderEntry(_name, _family, _contract, _builder(_arch), _fmt, _desc))
+    register_encoder(
+        EncoderEntry(_name, _family, _contract, _builder(_arch), _fmt, _desc, tiny=_arch.timm_kwargs == TINY)
+    )

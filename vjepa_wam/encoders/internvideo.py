@@ -306,4 +306,5 @@ _ENTRIES = (
 )  # fmt: skip
 
 for _name, _family, _cls, _arch, _contract, _fmt, _desc in _ENTRIES:
-    register_encoder(EncoderEntry(_name, _family, _contract, _builder(_cls, _arch), _fmt, _desc))
+    register_encoder(EncoderEntry(_name, _family, _contract, _builder(_cls, _arch), _fmt, _desc,
+                                  tiny=_arch in (IV3_TINY, IV2_TINY)))

@@ -103,6 +103,7 @@ def register_recipe(recipe: Mapping, weights: Path) -> EncoderEntry:
             description,
             pretrained=True,
             default_weights=str(weights),
+            tiny=base.tiny,
         )
     )
 

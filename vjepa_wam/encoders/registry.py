@@ -13,7 +13,6 @@ processes: the demo and the latent cache rely on that.  Entries marked ``pretrai
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from vjepa_wam.encoders.base import FrozenEncoder, PreprocessContract
+from vjepa_wam.registry import Registry
 
 FAMILY_MODULES = (
     "vjepa_wam.encoders.vjepa",
@@ -49,6 +49,7 @@ class EncoderEntry:
         pretrained: the default weights are trained ones shipped with the package (``vjepa_wam.encoders.pretrained``);
             False: official weights must be given, or the seeded random init is used.
         default_weights: pretrained entries: the shipped weights file, built when no ``weights`` are given.
+        tiny: a tiny variant (seconds on a CPU: tests, the demo, the CPU sweeps), not a published model.
     """
 
     name: str
@@ -59,41 +60,40 @@ class EncoderEntry:
     description: str
     pretrained: bool = False
     default_weights: str | None = None
+    tiny: bool = False
 
 
-_REGISTRY: dict[str, EncoderEntry] = {}
-_LOADED = False
+def _load_families() -> None:
+    for module in FAMILY_MODULES:
+        importlib.import_module(module)
+
+
+_REGISTRY: Registry[EncoderEntry] = Registry("encoder", load=_load_families)
 
 
 def register_encoder(entry: EncoderEntry) -> EncoderEntry:
     """Add ``entry``; a name registered twice raises ValueError."""
-    if entry.name in _REGISTRY:
-        raise ValueError(f"encoder {entry.name!r} is already registered (family {_REGISTRY[entry.name].family})")
-    _REGISTRY[entry.name] = entry
-    return entry
-
-
-def _ensure_loaded() -> None:
-    global _LOADED
-    if not _LOADED:
-        _LOADED = True
-        for module in FAMILY_MODULES:
-            importlib.import_module(module)
+    return _REGISTRY.register(entry.name, entry)
 
 
 def list_encoders() -> list[str]:
     """All registered names, sorted."""
-    _ensure_loaded()
-    return sorted(_REGISTRY)
+    return _REGISTRY.names()
 
 
 def encoder_entry(name: str) -> EncoderEntry:
     """The entry registered as ``name``; an unknown name raises ValueError listing the closest names."""
-    _ensure_loaded()
-    if name not in _REGISTRY:
-        close = difflib.get_close_matches(name, list(_REGISTRY), n=5, cutoff=0.3)
-        raise ValueError(f"unknown encoder {name!r}; closest registered names: {close or sorted(_REGISTRY)}")
-    return _REGISTRY[name]
+    return _REGISTRY.get(name)
+
+
+def tiny_encoders() -> list[str]:
+    """One tiny random-init variant per registered family (``EncoderEntry.tiny``, not pretrained; the first by name)."""
+    by_family: dict[str, str] = {}
+    for name in list_encoders():
+        entry = encoder_entry(name)
+        if entry.tiny and not entry.pretrained:
+            by_family.setdefault(entry.family, name)
+    return sorted(by_family.values())
 
 
 def build_encoder(
@@ -149,6 +149,7 @@ def describe_encoders() -> list[dict]:
                 "weight_format": entry.weight_format,
                 "description": entry.description,
                 "pretrained": entry.pretrained,
+                "tiny": entry.tiny,
             }
         )
     return rows

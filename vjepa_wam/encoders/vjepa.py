@@ -304,7 +304,9 @@ _ENTRIES = (
      FMT_2.format(file="tests", hub="(tests)"), "tiny random V-JEPA 2 (tests)"),
 )  # fmt: skip
 
+_TINY = {"vjepa2_1_tiny", "vjepa2_1_tiny_p16", "vjepa2_tiny"}  # the tiny variants (EncoderEntry.tiny)
 for _name, _family, _arch, _res, _hf, _fmt, _desc in _ENTRIES:
     register_encoder(
-        EncoderEntry(_name, _family, _contract(_res, _arch.patch_size, _arch.dim), _builder(_arch, _hf), _fmt, _desc)
+        EncoderEntry(_name, _family, _contract(_res, _arch.patch_size, _arch.dim), _builder(_arch, _hf), _fmt, _desc,
+                     tiny=_name in _TINY)
     )

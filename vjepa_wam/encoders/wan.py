@@ -111,6 +111,6 @@ register_encoder(
     EncoderEntry(
         "wan2_2_vae_tiny", "wan2_2_vae", PreprocessContract(64, _MEAN, _STD, 8, 2, (1,), 16),
         _builder(CONFIGS["wan2_2_vae_tiny"]), FMT.format(file=WEIGHT_FILE, hub="tests"),
-        "tiny random WAN2.2-style VAE (tests)",
+        "tiny random WAN2.2-style VAE (tests)", tiny=True,
     )
 )  # fmt: skip

@@ -32,6 +32,7 @@ import numpy as np
 
 from vjepa_wam.control.config import ActionPrefix, ControlConfig
 from vjepa_wam.control.executor import ChunkExecutor, action_jerk
+from vjepa_wam.registry import Registry
 
 
 # -- data passed between simulator, worker and policy -------------------------------------------------
@@ -236,31 +237,25 @@ class EnvEntry:
     listing: Mapping[str, Any]
 
 
-_REGISTRY: dict[str, EnvEntry] = {}
+_REGISTRY: Registry[EnvEntry] = Registry("sim env")
 
 
 def register_env(name: str, target: str, **listing_defaults: Any) -> None:
     """Registers ``name`` -> ``"package.module:Class"`` (imported only when used)."""
-    if name in _REGISTRY:
-        raise ValueError(f"sim env {name!r} is already registered (as {_REGISTRY[name].target})")
     if ":" not in target:
         raise ValueError(f"sim env target {target!r} must look like 'package.module:Class'")
-    _REGISTRY[name] = EnvEntry(target, dict(listing_defaults))
+    _REGISTRY.register(name, EnvEntry(target, dict(listing_defaults)))
 
 
 def available_envs() -> list[str]:
-    return sorted(_REGISTRY)
+    return _REGISTRY.names()
 
 
 def env_entry(name: str) -> EnvEntry:
     """The registry entry of ``name``; a ``module:Class`` string is accepted as an unregistered adapter."""
-    if name in _REGISTRY:
-        return _REGISTRY[name]
-    if ":" in name:
+    if ":" in name and name not in _REGISTRY:
         return EnvEntry(name, {})
-    close = difflib.get_close_matches(name, list(_REGISTRY), n=3)
-    hint = f"; did you mean {close}?" if close else ""
-    raise ValueError(f"unknown sim env {name!r}; registered: {available_envs()}{hint}")
+    return _REGISTRY.get(name)
 
 
 def load_target(target: str) -> type[SimEnv]:

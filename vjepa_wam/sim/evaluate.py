@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from vjepa_wam.control.config import ActionPrefix, ControlConfig
-from vjepa_wam.io import write_video
+from vjepa_wam.io import write_text_atomic, write_video
 from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
 from vjepa_wam.sim.results import append_result, is_lost, latest_records, merge_results, read_results, summarize
 from vjepa_wam.sim.worker import WorkerDied, WorkerProcess, query_env_spec
@@ -460,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         args.out = str(Path(args.out).with_suffix(".tables.json"))
     text = json.dumps(tables, indent=2, sort_keys=True)
     if args.out:
-        Path(args.out).write_text(text + "\n")
+        write_text_atomic(args.out, text + "\n")
     print(text if args.command == "merge" and not args.out else json.dumps(tables["pooled"]))
     return tables
 

@@ -9,13 +9,14 @@ see ``vjepa_wam.sim.evaluate``) are counted apart in every table.
 from __future__ import annotations
 
 import json
-import os
 from collections import defaultdict
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from vjepa_wam.io import append_jsonl
 
 RESULT_KEYS = ("episode_id", "suite", "task", "category", "seed", "init_state", "instruction", "success", "steps",
                "seconds", "failure_reason", "lost", "infra_failures", "jerk")
@@ -43,10 +44,7 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
 
 
 def append_result(path: Path, record: Mapping[str, Any]) -> None:
-    with open(path, "a") as handle:
-        handle.write(json.dumps(dict(record), sort_keys=True) + "\n")
-        handle.flush()
-        os.fsync(handle.fileno())
+    append_jsonl(path, record)
 
 
 # -- tables --------------------------------------------------------------------------------------------

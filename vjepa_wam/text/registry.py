@@ -7,12 +7,12 @@ Builders import their backends lazily.  Every build runs under a fixed RNG seed,
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 
+from vjepa_wam.registry import Registry
 from vjepa_wam.text.base import FrozenTextEncoder
 
 BUILD_SEED = 0
@@ -59,15 +59,12 @@ def _tiny(name: str, path: str | None, **options: object) -> FrozenTextEncoder:
     return TinyTextEncoder(name, **options)  # type: ignore[arg-type]
 
 
-_REGISTRY: dict[str, TextEntry] = {}
+_REGISTRY: Registry[TextEntry] = Registry("text encoder")
 
 
 def register_text_encoder(entry: TextEntry) -> TextEntry:
     """Add ``entry``; a name registered twice raises ValueError."""
-    if entry.name in _REGISTRY:
-        raise ValueError(f"text encoder {entry.name!r} is already registered")
-    _REGISTRY[entry.name] = entry
-    return entry
+    return _REGISTRY.register(entry.name, entry)
 
 
 register_text_encoder(
@@ -80,15 +77,12 @@ register_text_encoder(TextEntry("tiny_text", 32, 64, _tiny, "none (random init)"
 
 
 def list_text_encoders() -> list[str]:
-    return sorted(_REGISTRY)
+    return _REGISTRY.names()
 
 
 def text_entry(name: str) -> TextEntry:
     """The entry ``name``; an unknown name raises ValueError listing the closest names."""
-    if name not in _REGISTRY:
-        close = difflib.get_close_matches(name, list(_REGISTRY), n=3, cutoff=0.3)
-        raise ValueError(f"unknown text encoder {name!r}; closest registered names: {close or sorted(_REGISTRY)}")
-    return _REGISTRY[name]
+    return _REGISTRY.get(name)
 
 
 def text_encoder_dim(name: str) -> int:
