@@ -54,6 +54,8 @@ def run(cmd: Sequence[str], log: list[dict]) -> None:
     print("+", " ".join(cmd), flush=True)
     start = time.monotonic()
     env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}
+    # the checkout on the import path: configs of the studies name classes of experiments/, which is not installed
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
     subprocess.run(list(cmd), check=True, cwd=REPO, env=env)
     log.append({"cmd": " ".join(cmd), "seconds": round(time.monotonic() - start, 1)})
 
