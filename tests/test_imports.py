@@ -96,6 +96,7 @@ def layer_violations(graph: dict[str, set[str]]) -> list[str]:
         ("vjepa_wam", "data_prep", "the package imports nothing of the converter tools"),
         ("vjepa_wam", "benchmarks", "the package imports nothing of the benchmarks"),
         ("vjepa_wam.encoders", "vjepa_wam.models", "encoders depend on nn/ only; models/ may import encoders/"),
+        ("vjepa_wam.policy", "vjepa_wam.serve", "serve/ depends on the policy, never the reverse"),
     ]
     bad = []
     for module, targets in sorted(graph.items()):
@@ -143,4 +144,24 @@ def test_a_cycle_is_found_and_named(tmp_path, where):
     assert layer_violations(graph) == [
         "vjepa_wam.c -> data_prep: the package imports nothing of the converter tools",
         "vjepa_wam.c -> data_prep.x: the package imports nothing of the converter tools",
+    ]
+
+
+def test_the_policy_never_imports_serve_at_module_or_function_level(tmp_path):
+    graph = import_graph()
+    policy_files = [m for m in graph if _in(m, "vjepa_wam.policy")]
+    assert {"vjepa_wam.policy.policy", "vjepa_wam.policy.request"} <= set(policy_files)
+    assert [f"{m} -> {t}" for m in policy_files for t in graph[m] if _in(t, "vjepa_wam.serve")] == []
+    assert "vjepa_wam.policy.request" in graph["vjepa_wam.serve.protocol"]  # the arrow that may exist
+    for package in PACKAGES:  # the rule catches a function-level import in a copy of the layout
+        (tmp_path / package).mkdir()
+        (tmp_path / package / "__init__.py").write_text("")
+    for package in ("policy", "serve"):
+        (tmp_path / "vjepa_wam" / package).mkdir()
+        (tmp_path / "vjepa_wam" / package / "__init__.py").write_text("")
+    (tmp_path / "vjepa_wam" / "serve" / "protocol.py").write_text("")
+    (tmp_path / "vjepa_wam" / "policy" / "x.py").write_text("def f():\n    from vjepa_wam.serve import protocol\n")
+    assert layer_violations(import_graph(tmp_path)) == [
+        "vjepa_wam.policy.x -> vjepa_wam.serve: serve/ depends on the policy, never the reverse",
+        "vjepa_wam.policy.x -> vjepa_wam.serve.protocol: serve/ depends on the policy, never the reverse",
     ]

@@ -10,7 +10,9 @@ import pytest
 
 from tests.sim.fake_envs import CountingEnv
 from vjepa_wam.control import ChunkExecutor, ControlConfig, TemporalEnsemble, action_jerk
-from vjepa_wam.control.robot import PREFIX_KEY, RobotLoop
+from vjepa_wam.control.config import PREFIX_KEY
+from vjepa_wam.control.robot import RobotLoop
+from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.sim.base import EpisodeSpec, run_episode
 
 
@@ -148,7 +150,8 @@ def test_control_robot_loop_with_a_slow_policy_never_runs_a_stale_or_future_acti
     period = 0.004
     policy = SlowPolicy(robot, period)
     loop = RobotLoop(policy, ControlConfig(mode=mode, delay_steps=3), exec_steps=4, control_hz=1 / period,
-                     observe=lambda: {"step": len(robot["sent"])}, send=robot["sent"].append)
+                     observe=lambda: PolicyRequest({"cam": np.zeros((2, 2, 3), np.uint8)}, np.zeros(2), "move"),
+                     send=robot["sent"].append)
     stats = loop.run(60)
     sent = np.stack(robot["sent"])
     np.testing.assert_allclose(sent[:, 0], np.arange(60), rtol=1e-12)  # each step's own action, whatever the latency

@@ -14,7 +14,8 @@ import torch
 from tests.serve.test_policy import requests
 from vjepa_wam.policy import WAMPolicy
 from vjepa_wam.policy.policy_config import read_checkpoint
-from vjepa_wam.serve.protocol import Observation, ObservationSpec
+from vjepa_wam.policy.request import PolicyRequest
+from vjepa_wam.serve.protocol import ObservationSpec
 from vjepa_wam.serve.server import Batcher, PolicyServer, build_parser, check_arguments
 
 
@@ -23,11 +24,10 @@ def policy(tiny_layout_checkpoint) -> WAMPolicy:
     return WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=None)
 
 
-def observation(seed: int, **changes) -> Observation:
+def observation(seed: int, **changes) -> PolicyRequest:
     (request,) = requests(1, seed=seed)
     noise = np.random.default_rng(seed).normal(size=(16, 7)).astype(np.float32)
-    return Observation(**{"frames": request.frames, "state": request.state, "prompt": request.instruction,
-                          "noise_KA": noise, **changes})
+    return request.replace(**{"noise": noise, **changes})
 
 
 def test_a_failing_row_is_retried_alone_and_only_it_gets_the_error(policy):
@@ -36,7 +36,7 @@ def test_a_failing_row_is_retried_alone_and_only_it_gets_the_error(policy):
     alone = batcher.answer([good])[0]
     empty = {v: np.zeros((2, 0, 0, 3), np.uint8) for v in policy.views}  # what the checks refuse, forced in here
     nan_noise = np.full((16, 7), np.nan, np.float32)
-    results = batcher.answer([good, observation(1, frames=empty), observation(2, noise_KA=nan_noise)])
+    results = batcher.answer([good, observation(1, frames=empty), observation(2, noise=nan_noise)])
     np.testing.assert_allclose(results[0], alone, atol=0, rtol=0)  # decided alone after the batch failed
     assert isinstance(results[1], RuntimeError) and "greater than 0" in str(results[1])
     assert isinstance(results[2], FloatingPointError) and "not finite" in str(results[2])

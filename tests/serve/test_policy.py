@@ -10,7 +10,7 @@ import torch
 from vjepa_wam.models.inference import InferenceOptions
 from vjepa_wam.modules import WorldActionTraining
 from vjepa_wam.policy import WAMPolicy
-from vjepa_wam.sim.base import PolicyRequest
+from vjepa_wam.policy.request import PolicyRequest
 
 
 def requests(n: int, size: int = 64, seed: int = 0) -> list[PolicyRequest]:
@@ -83,7 +83,7 @@ def test_a_stage_mismatch_is_one_clear_error(tmp_path, tiny_layout_checkpoint):
 
 def test_rtc_requests_hold_the_running_plan_in_process_and_through_the_server(tiny_layout_checkpoint):
     from vjepa_wam.control import ActionPrefix
-    from vjepa_wam.serve.protocol import Observation, ObservationSpec, packb, unpackb
+    from vjepa_wam.serve.protocol import ObservationSpec, packb, unpackb
     from vjepa_wam.serve.server import Batcher
 
     def act(prefix=None, index=0):
@@ -104,13 +104,12 @@ def test_rtc_requests_hold_the_running_plan_in_process_and_through_the_server(ti
     (request,) = requests(1)
     wire = {"observation/image": request.frames["agentview"][1], "observation/wrist_image": request.frames["wrist"][1],
             "observation/state": request.state, "prompt": request.instruction, "rtc_prefix": prefix.to_dict()}
-    _, _, parsed = spec.parse(unpackb(packb(wire)))  # over openpi's framing
+    parsed = spec.parse(unpackb(packb(wire)))  # over openpi's framing
     np.testing.assert_array_equal(parsed.prefix.actions_PA, prefix.actions_PA)
     assert (parsed.prefix.frozen_steps, parsed.prefix.max_guidance) == (3, 5.0)
     policy = WAMPolicy.from_checkpoint(tiny_layout_checkpoint)
     noise = policy.noise.draw(["libero/t/0"])[0].numpy()
-    served = Batcher(policy, 4, 0.0).infer([Observation(request.frames, request.state, request.instruction, noise,
-                                                        prefix=parsed.prefix)])[0]
+    served = Batcher(policy, 4, 0.0).infer([request.replace(noise=noise, prefix=parsed.prefix)])[0]
     np.testing.assert_allclose(served, held, atol=1e-5)  # the server samples the same real-time chunk
     with pytest.raises(ValueError, match=r"'rtc_prefix' must be \{'actions': \(P <= 16, 7\) floats"):
         spec.parse({**wire, "rtc_prefix": {"actions": np.zeros((20, 7)), "frozen_steps": 2, "max_guidance": 1.0}})

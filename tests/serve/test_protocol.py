@@ -6,6 +6,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.serve.protocol import (
     FrameHistory,
     ObservationSpec,
@@ -54,7 +55,7 @@ def test_keys_default_to_openpis_and_remap():
 @pytest.mark.parametrize("changes, message", [
     ({"observation/state": None}, r"observation lacks \['observation/state'\]"),
     ({"observation/state": np.zeros(7)}, r"'observation/state' must hold 8 numbers, got shape \(7,\)"),
-    ({"observation/state": "x"}, "'observation/state' must hold 8 numbers, got not numeric"),
+    ({"observation/state": "x"}, "'observation/state' must be a vector of numbers, got not numeric"),
     ({"observation/state": np.full(8, np.nan)}, "non-finite"),
     ({"observation/image": np.zeros((224, 224, 3), np.float32)}, "must be a \\(H, W, 3\\) uint8 image, got float32"),
     ({"observation/image": np.zeros((3, 224, 224), np.uint8)}, r"got uint8 \(3, 224, 224\)"),
@@ -68,10 +69,14 @@ def test_bad_observations_name_the_key(changes, message):
         spec().parse(obs(**changes))
 
 
-def test_a_good_observation():
-    current, past, parsed = spec().parse(obs(step=np.int64(3), noise=np.ones((16, 7))))
-    assert set(current) == {"agentview", "wrist"} and past == {"agentview": None, "wrist": None}
-    assert parsed.state.dtype == np.float32 and parsed.step == 3 and parsed.noise_KA.dtype == np.float32
+def test_a_good_observation_is_the_one_request_type():
+    parsed = spec().parse(obs(step=np.int64(3), noise=np.ones((16, 7))))
+    assert isinstance(parsed, PolicyRequest) and parsed.instruction == "open the drawer"
+    assert set(parsed.frames) == {"agentview", "wrist"} and parsed.past("agentview") is None
+    assert parsed.current("wrist").shape == (224, 224, 3)
+    assert parsed.state.dtype == np.float32 and parsed.step == 3 and parsed.noise.dtype == np.float32
+    with_past = spec().parse(obs(**{"observation/image_past": np.zeros((224, 224, 3), np.uint8)}))
+    assert with_past.frames["agentview"].shape == (2, 224, 224, 3) and not with_past.past("agentview").any()
 
 
 def frame(value: int) -> dict[str, np.ndarray]:
@@ -107,9 +112,9 @@ def test_what_could_crash_a_batch_is_refused_before_it(changes, message):
 
 
 def test_episode_start_and_stride_fields():
-    _, _, parsed = spec().parse(obs(reset=True, replan_steps=np.int64(5)))
-    assert parsed.reset and parsed.stride == 5
-    assert not spec().parse(obs())[2].reset
+    parsed = spec().parse(obs(reset=True, replan_steps=np.int64(5)))
+    assert parsed.first and parsed.stride == 5
+    assert not spec().parse(obs()).first and spec().parse(obs(episode_start=True)).first
     assert control_message({"reset": True}) == "started" and control_message({"episode_start": True}) == "started"
     assert control_message({"episode_end": True}) == "ended" and control_message({"replan_steps": 5}) is None
     assert control_message(obs(reset=True)) is None  # an observation, not a control message

@@ -11,10 +11,11 @@ The policy is anything with openpi's client interface, ``infer(observation: dict
 :class:`vjepa_wam.serve.client.PolicyClient` (numpy, msgpack and websockets only: :meth:`RobotLoop.connect`)
 or openpi-client's ``WebsocketClientPolicy`` for a ``vjepa-wam serve`` server, or an in-process adapter.  Each
 :meth:`RobotLoop.run` is one episode: it starts with the policy's ``reset()`` (an explicit episode start on the
-server) and every observation carries ``step``, the control step it was taken at, so the server picks the past
-frame ``past_offset`` steps back whatever the replanning rate.  In ``rtc`` mode the observation also carries
-:data:`PREFIX_KEY`, the running plan as ``ActionPrefix.to_dict()`` (``actions`` (P, A), ``frozen_steps``,
-``max_guidance``), for the server to sample the next chunk with real-time chunking.
+server).  The robot's ``observe()`` returns a :class:`vjepa_wam.policy.request.PolicyRequest` (the current frame
+of every view, the state, the instruction); the loop sets its ``step``, the control step it was taken at (so the
+server picks the past frame ``past_offset`` steps back whatever the replanning rate), and in ``rtc`` mode its
+``prefix``, the running plan, for the server to sample the next chunk with real-time chunking; it is sent in its
+wire form (``PolicyRequest.to_dict``) in the keys the server announces in its metadata (openpi's otherwise).
 """
 
 from __future__ import annotations
@@ -27,9 +28,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vjepa_wam.control.config import PREFIX_KEY, ControlConfig
-from vjepa_wam.serve.protocol import STEP_KEY
+from vjepa_wam.control.config import ControlConfig
 from vjepa_wam.control.executor import ChunkExecutor, action_jerk
+from vjepa_wam.policy.request import PolicyRequest, WireKeys
 
 
 class ChunkPolicy(Protocol):
@@ -67,23 +68,26 @@ class RobotLoop:
         control: the execution mode; ``latency_ms`` is turned into steps at ``control_hz``.
         exec_steps: actions executed per chunk before the next request.
         control_hz: the control rate.
-        observe: returns the robot's current observation (the server's keys: images, state, prompt).
+        observe: returns the robot's current observation: a :class:`PolicyRequest` of the current frame per view
+            ((H, W, 3) uint8), the raw state and the instruction.
         send: sends one (A,) raw action to the robot.
         clock: monotonic seconds (injectable for tests).
         sleep: sleeps for the given seconds.
     """
 
     def __init__(self, policy: ChunkPolicy, control: ControlConfig, exec_steps: int, control_hz: float,
-                 observe: Callable[[], Mapping[str, Any]], send: Callable[[np.ndarray], None],
+                 observe: Callable[[], PolicyRequest], send: Callable[[np.ndarray], None],
                  clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
         if control_hz <= 0:
             raise ValueError(f"RobotLoop.control_hz must be > 0, got {control_hz}")
         self.policy, self.control, self.exec_steps, self.control_hz = policy, control, exec_steps, control_hz
         self.observe, self.send, self.clock, self.sleep = observe, send, clock, sleep
+        self._keys: WireKeys | None = None  # the server's key table, read at the first request
+        self._keys_read = False
 
     @classmethod
     def connect(cls, url: str, control: ControlConfig, exec_steps: int, control_hz: float,
-                observe: Callable[[], Mapping[str, Any]], send: Callable[[np.ndarray], None],
+                observe: Callable[[], PolicyRequest], send: Callable[[np.ndarray], None],
                 api_key: str | None = None, **kwargs: Any) -> RobotLoop:
         """A loop over ``vjepa-wam serve`` at ``url`` through the light client (it declares ``exec_steps`` as its
         replanning stride)."""
@@ -92,13 +96,23 @@ class RobotLoop:
         return cls(PolicyClient(url, api_key, replan_steps=exec_steps), control, exec_steps, control_hz, observe,
                    send, **kwargs)
 
+    def keys(self) -> WireKeys | None:
+        """The key table of the policy's metadata (``get_server_metadata()``); None (openpi's keys) without one."""
+        if not self._keys_read:
+            metadata = getattr(self.policy, "get_server_metadata", dict)()
+            if isinstance(metadata, Mapping) and "views" in metadata:
+                self._keys = WireKeys.from_metadata(metadata)
+            self._keys_read = True
+        return self._keys
+
     def _request(self, executor: ChunkExecutor, step: int) -> dict:
-        obs = {**self.observe(), STEP_KEY: step}
-        prefix = executor.prefix(step)
-        if prefix is not None:
-            obs[PREFIX_KEY] = prefix.to_dict()
+        observed = self.observe()
+        if not isinstance(observed, PolicyRequest):
+            raise TypeError(f"RobotLoop.observe must return a PolicyRequest (current frame per view, state, "
+                            f"instruction), got {type(observed).__name__}")
+        request = observed.replace(step=step, prefix=executor.prefix(step))
         executor.sent(step)
-        return obs
+        return request.to_dict(self.keys())
 
     def _infer(self, obs: dict) -> np.ndarray:
         return np.asarray(self.policy.infer(obs)["actions"], dtype=np.float64)

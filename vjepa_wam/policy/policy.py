@@ -1,4 +1,5 @@
-"""The policy of a trained model: simulator requests (or served observations) -> one batched imagine-then-act pass.
+"""The policy of a trained model: requests (:class:`vjepa_wam.policy.request.PolicyRequest`) -> one batched
+imagine-then-act pass.
 
 ``WAMPolicy.act(requests)`` stacks the [past, current] frames of every view of every pending request into one
 uint8 clip (B, V, 2, C, H, W), preprocesses it for the frozen encoder and runs the inference core
@@ -7,9 +8,10 @@ Euler steps), and returns denormalized action chunks.  Each distinct instruction
 cached (the ``prompt_cache`` most recently used ones: a server seeing many prompts stays bounded).  The policy is
 built from plain parts (model, encoders, normalizer, views): from a LightningModule, a checkpoint (read without
 the LightningModule) or an exported folder.
-The flow-matching noise of each chunk comes from its episode's own generator (:class:`EpisodeNoise`), so an
-evaluation is reproducible: the same checkpoint, seed and episodes give the same rollouts whatever the number of
-simulator workers and however their requests were batched.  A request that carries the running plan
+The flow-matching noise of each chunk is the request's own (``PolicyRequest.noise``) or comes from its episode's
+generator (:class:`EpisodeNoise`, :meth:`WAMPolicy.noise_for`: the one place noise is drawn, in process and in the
+server), so an evaluation is reproducible: the same checkpoint, seed and episodes give the same rollouts whatever
+the number of simulator workers and however their requests were batched.  A request that carries the running plan
 (``PolicyRequest.prefix``, the ``rtc`` execution mode) gets its chunk by real-time chunking (``vjepa_wam.control.rtc``)
 over the same cached context and velocity.
 
@@ -32,6 +34,7 @@ from vjepa_wam.encoders.base import FrozenEncoder
 from vjepa_wam.models.inference import FastPolicyCore, InferenceOptions, Prompt
 from vjepa_wam.models.wam import WorldActionModel
 from vjepa_wam.policy.policy_config import PolicyConfig, read_checkpoint
+from vjepa_wam.policy.request import PolicyRequest
 
 
 class EpisodeNoise:
@@ -41,11 +44,16 @@ class EpisodeNoise:
     Args:
         seed: the evaluation's noise seed (another seed re-rolls the policy noise of every episode).
         shape: the noise of one chunk, (K, A).
+        keep: most episodes whose generator is kept, least recently drawn dropped first (a long-running server
+            sees episodes without end; an evaluation has far fewer running at once, and a dropped episode that is
+            run again restarts its generator anyway).
     """
 
-    def __init__(self, seed: int, shape: tuple[int, int]) -> None:
-        self.seed, self.shape = int(seed), tuple(shape)
-        self._generators: dict[str, torch.Generator] = {}
+    def __init__(self, seed: int, shape: tuple[int, int], keep: int = 4096) -> None:
+        if keep < 1:
+            raise ValueError(f"EpisodeNoise.keep must be >= 1, got {keep}")
+        self.seed, self.shape, self.keep = int(seed), tuple(shape), keep
+        self._generators: OrderedDict[str, torch.Generator] = OrderedDict()
 
     def episode_seed(self, episode_id: str) -> int:
         return zlib.crc32(f"{self.seed}:{episode_id}".encode())
@@ -58,7 +66,10 @@ class EpisodeNoise:
             generator = self._generators.get(episode_id)
             if generator is None or (restart is not None and restart[b]):
                 generator = self._generators[episode_id] = torch.Generator().manual_seed(self.episode_seed(episode_id))
+            self._generators.move_to_end(episode_id)
             rows.append(torch.randn(self.shape, generator=generator))
+        while len(self._generators) > self.keep:
+            self._generators.popitem(last=False)
         return torch.stack(rows)
 
 
@@ -209,25 +220,32 @@ class WAMPolicy:
         velocity = self.core.velocity_fn(self.core.context(inputs, state_BS, prompt))
         return rtc_sample(velocity, noise_BKA.float(), *targets, steps=self.core.options.steps)
 
-    def _video(self, requests) -> torch.Tensor:
+    def noise_for(self, requests: Sequence[PolicyRequest]) -> torch.Tensor | None:
+        """(B, K, A) flow noise of a batch: a request's own ``noise``, else its episode's next draw
+        (:class:`EpisodeNoise`, restarted by ``first``), else (no noise seed) torch's global generator; None when
+        every row would come from the global generator (the core then draws it)."""
+        drawn_rows = [r for r in requests if r.noise is None]
+        if self.noise is None and len(drawn_rows) == len(requests):
+            return None
+        drawn = iter(self.noise.draw([r.episode_id for r in drawn_rows], [r.first for r in drawn_rows])
+                     if self.noise is not None and drawn_rows else ())
+        shape = (self.chunk, self.action_dim)
+        return torch.stack([torch.as_tensor(np.asarray(r.noise, dtype=np.float32)) if r.noise is not None
+                            else next(drawn) if self.noise is not None else torch.randn(shape) for r in requests])
+
+    def _video(self, requests: Sequence[PolicyRequest]) -> torch.Tensor:
         """(B, V, 2, C, H, W) uint8 in the model's view order (by name, else by position)."""
-        clips = []
-        for r in requests:
-            cams = list(r.frames)
-            names = self.views if all(v in r.frames for v in self.views) else cams
-            if len(names) != len(self.views):
-                raise ValueError(
-                    f"request of episode {r.episode_id} has cameras {cams}, the model expects views {self.views}"
-                )
-            clips.append(np.stack([r.frames[n] for n in names]))  # (V, 2, H, W, 3)
+        clips = [np.stack([r.frames[n] for n in r.view_names(self.views)]) for r in requests]  # (V, 2, H, W, 3)
         return torch.from_numpy(np.stack(clips)).permute(0, 1, 2, 5, 3, 4).contiguous()
 
-    def act(self, requests) -> list[np.ndarray]:
+    def act(self, requests: Sequence[PolicyRequest]) -> list[np.ndarray]:
         if not requests:
             return []
-        noise = None if self.noise is None else self.noise.draw([r.episode_id for r in requests],
-                                                                [r.first for r in requests])
-        pixels = None if self.blind else self.pixels(self._video(requests))
+        return self.answer(requests, None if self.blind else self.pixels(self._video(requests)))
+
+    def answer(self, requests: Sequence[PolicyRequest], pixels_XCTHW: torch.Tensor | None) -> list[np.ndarray]:
+        """The chunks of ``requests`` from their preprocessed pixels (:meth:`pixels`): where a request's fields
+        (state, instruction, noise, prefix) become :meth:`decide`'s arguments, for this process and the server."""
         states = np.stack([np.asarray(r.state, dtype=np.float32) for r in requests])
-        return list(self.decide(pixels, states, [r.instruction for r in requests], noise,
+        return list(self.decide(pixels_XCTHW, states, [r.instruction for r in requests], self.noise_for(requests),
                                 [r.prefix for r in requests]))

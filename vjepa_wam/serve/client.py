@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.control.config import PREFIX_KEY
-from vjepa_wam.serve.protocol import NOISE_KEY, RESET_KEY, STEP_KEY, STRIDE_KEY, packb, unpackb
+from vjepa_wam.policy.request import PolicyRequest, WireKeys
+from vjepa_wam.serve.protocol import RESET_KEY, STEP_KEY, STRIDE_KEY, packb, unpackb
 
 log = logging.getLogger("vjepa_wam.serve.client")
 
@@ -117,11 +117,20 @@ class PolicyClient:
     def get_server_metadata(self) -> dict:
         return self._metadata
 
-    def infer(self, obs: dict) -> dict:
-        """The server's answer to one observation, ``{"actions": (K, A) float32, "server_timing": ...}``; a dropped
-        connection is reopened and the observation sent again (the server's frame history then starts afresh)."""
+    @property
+    def keys(self) -> WireKeys | None:
+        """The server's key table (from its metadata); None for a server that announces none (a request is then
+        sent in openpi's keys, its cameras in order)."""
+        return WireKeys.from_metadata(self._metadata) if "views" in self._metadata else None
+
+    def infer(self, obs: dict | PolicyRequest) -> dict:
+        """The server's answer to one observation (openpi's dict, or a :class:`PolicyRequest`, sent in the server's
+        keys), ``{"actions": (K, A) float32, "server_timing": ...}``; a dropped connection is reopened and the
+        observation sent again (the server's frame history then starts afresh)."""
         from websockets.exceptions import ConnectionClosed
 
+        if isinstance(obs, PolicyRequest):
+            obs = obs.to_dict(self.keys)
         try:
             return self._exchange(obs)
         except (ConnectionClosed, OSError) as err:
@@ -176,7 +185,7 @@ class RemotePolicy:
         self._connections: list[PolicyClient] = []
         self.metadata = self._connect().get_server_metadata()
         meta = self.metadata
-        self.views, self.image_keys, self.past_keys = meta["views"], meta["image_keys"], meta["past_image_keys"]
+        self.views, self.keys = meta["views"], WireKeys.from_metadata(meta)
         self.noise = None if noise_seed is None else EpisodeNoise(noise_seed, (meta["chunk"], meta["action_dim"]))
 
     def _connect(self) -> PolicyClient:
@@ -184,22 +193,9 @@ class RemotePolicy:
         self._connections.append(client)
         return client
 
-    def observation(self, request, noise_KA: np.ndarray | None) -> dict[str, Any]:
-        """The openpi observation of a simulator request: current and past frame of every view, state, prompt."""
-        names = self.views if all(v in request.frames for v in self.views) else list(request.frames)
-        if len(names) != len(self.views):
-            raise ValueError(f"request of episode {request.episode_id} has cameras {list(request.frames)}, the served "
-                             f"policy expects views {self.views}")
-        obs: dict[str, Any] = {self.metadata["state_key"]: np.asarray(request.state, dtype=np.float32),
-                               self.metadata["prompt_key"]: request.instruction}
-        for view, name in zip(self.views, names):
-            frames = np.asarray(request.frames[name])
-            obs[self.image_keys[view]], obs[self.past_keys[view]] = frames[1], frames[0]
-        if noise_KA is not None:
-            obs[NOISE_KEY] = np.asarray(noise_KA, dtype=np.float32)
-        if getattr(request, "prefix", None) is not None:  # the rtc execution mode: the plan running meanwhile
-            obs[PREFIX_KEY] = request.prefix.to_dict()
-        return obs
+    def observation(self, request: PolicyRequest, noise_KA: np.ndarray | None) -> dict[str, Any]:
+        """The wire form of a request in the server's keys, with ``noise_KA`` (its episode's noise) when given."""
+        return (request if noise_KA is None else request.replace(noise=noise_KA)).to_dict(self.keys)
 
     def act(self, requests: Sequence) -> list[np.ndarray]:
         if not requests:

@@ -1,4 +1,10 @@
-"""openpi's policy protocol: msgpack-numpy framing, the observation a served policy expects and its metadata.
+"""openpi's policy protocol: msgpack-numpy framing, the checks a served policy adds to the one request type and
+the per-connection frame history.
+
+A received observation is a :class:`vjepa_wam.policy.request.PolicyRequest` in its wire form: its keys (the key
+table :class:`~vjepa_wam.policy.request.WireKeys`) and the checks any policy needs are the request type's
+(``PolicyRequest.from_dict``); :class:`ObservationSpec` adds those of the served model (state dims, noise shape,
+image side).
 
 Framing is openpi's ``openpi_client.msgpack_numpy`` format, byte for byte: a numpy array travels as the map
 ``{b"__ndarray__": True, b"data": raw bytes, b"dtype": dtype.str, b"shape": shape}``, a numpy scalar as
@@ -18,6 +24,8 @@ Observation keys (openpi's by default; :class:`ObservationSpec` remaps them):
   control-step counter (0 at an episode's start);
 * ``noise`` (optional): the flow-matching start noise (K, A) float32, so that a remote evaluation draws the same
   per-episode noise as an in-process one;
+* ``episode_id`` (optional, str): the episode it belongs to; a request without ``noise`` gets its episode's
+  next draw of the server's per-episode noise (without ``episode_id``: the connection's current episode);
 * ``reset`` (optional, bool): this observation starts a new episode (the connection's frame history is cleared);
   a message of control keys only, ``{"reset": True}``, ``{"episode_start": True}`` or ``{"episode_end": True}``,
   clears it without a decision and is answered ``{"episode": "started" | "ended"}``;
@@ -39,11 +47,29 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from vjepa_wam.control.config import PREFIX_KEY, ActionPrefix
+from vjepa_wam.control.config import PREFIX_KEY
+from vjepa_wam.policy.request import (
+    EPISODE_END,
+    EPISODE_KEY,
+    EPISODE_START,
+    NOISE_KEY,
+    OPTIONAL_KEYS,
+    PAST_SUFFIX,
+    PROMPT_KEY,
+    RESET_KEY,
+    STATE_KEY,
+    STEP_KEY,
+    STRIDE_KEY,
+    PolicyRequest,
+    WireKeys,
+    default_image_keys,
+    optional_count,
+)
 
-PAST_SUFFIX = "_past"
-STEP_KEY, NOISE_KEY, RESET_KEY, STRIDE_KEY = "step", "noise", "reset", "replan_steps"
-EPISODE_START, EPISODE_END = "episode_start", "episode_end"
+__all__ = ["CONTROL_KEYS", "EPISODE_END", "EPISODE_KEY", "EPISODE_START", "MAX_IMAGE_SIDE", "NOISE_KEY",
+           "OPTIONAL_KEYS", "PAST_SUFFIX", "PREFIX_KEY", "RESET_KEY", "RESIZE_MODES", "STEP_KEY", "STRIDE_KEY",
+           "FrameHistory", "ObservationSpec", "control_message", "default_image_keys", "optional_count", "packb",
+           "pad_to_square", "unpackb"]
 CONTROL_KEYS = (RESET_KEY, EPISODE_START, EPISODE_END, STRIDE_KEY)  # what a control message may hold
 MAX_IMAGE_SIDE = 4096  # default bound of a received image's side (pixels)
 RESIZE_MODES = ("stretch", "pad")
@@ -73,26 +99,6 @@ unpackb = functools.partial(msgpack.unpackb, object_hook=_decode)
 
 
 # -- what a served policy expects --------------------------------------------------------------------------------
-def default_image_keys(views: list[str]) -> dict[str, str]:
-    """openpi's keys: the first view ``observation/image``, the second ``observation/wrist_image``."""
-    named = ["observation/image", "observation/wrist_image"]
-    return {v: named[i] if i < len(named) else f"observation/{v}" for i, v in enumerate(views)}
-
-
-@dataclass
-class Observation:
-    """One validated observation: the current and past frame of every view, the raw state, the instruction."""
-
-    frames: dict[str, np.ndarray]  # view -> (2, H, W, 3) uint8: [past, current]
-    state: np.ndarray  # (S,) float32
-    prompt: str
-    noise_KA: np.ndarray | None = None
-    step: int | None = None
-    prefix: ActionPrefix | None = None
-    reset: bool = False
-    stride: int | None = None
-
-
 def control_message(message: Any) -> str | None:
     """``"started"`` / ``"ended"`` when ``message`` is a control message (control keys only), else None."""
     if not isinstance(message, dict) or not message or any(k not in CONTROL_KEYS for k in message):
@@ -126,113 +132,45 @@ class ObservationSpec:
     chunk: int
     action_dim: int
     image_keys: dict[str, str] = field(default_factory=dict)
-    state_key: str = "observation/state"
-    prompt_key: str = "prompt"
+    state_key: str = STATE_KEY
+    prompt_key: str = PROMPT_KEY
     max_image_side: int = MAX_IMAGE_SIDE
 
     def __post_init__(self) -> None:
-        self.image_keys = {**default_image_keys(self.views), **self.image_keys}
-        unknown = sorted(set(self.image_keys) - set(self.views))
-        if unknown:
-            raise ValueError(f"image keys given for views {unknown}; the policy's views are {self.views}")
+        self.keys = WireKeys(self.views, self.image_keys, self.state_key, self.prompt_key)
+        self.image_keys = dict(self.keys.image_keys)
 
     @property
     def required_keys(self) -> list[str]:
-        return [self.image_keys[v] for v in self.views] + [self.state_key, self.prompt_key]
+        return self.keys.required
 
     @property
     def past_keys(self) -> dict[str, str]:
-        return {v: self.image_keys[v] + PAST_SUFFIX for v in self.views}
+        return self.keys.past_keys
 
-    def parse(self, obs: Any) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray | None], Observation]:
-        """(current frames, explicit past frames or None per view, the rest) of a received observation.
+    def parse(self, message: Any) -> PolicyRequest:
+        """The checked request of a received observation (its ``frames``: view -> (2, H, W, 3) where the past frame
+        was sent, else the current (H, W, 3)).
 
         Raises ValueError naming the offending key for a missing key, a wrong type, shape or dtype.
         """
-        if not isinstance(obs, dict):
-            raise ValueError(f"an observation must be a dict, got {type(obs).__name__}")
-        missing = [k for k in self.required_keys if k not in obs]
-        if missing:
-            raise ValueError(f"observation lacks {missing}; this policy expects keys {self.required_keys} "
-                             f"(optional: {sorted(self.past_keys.values())}, {STEP_KEY!r}, {NOISE_KEY!r}, "
-                             f"{PREFIX_KEY!r})")
-        current = {v: self._image(obs, self.image_keys[v]) for v in self.views}
-        past = {v: self._image(obs, k) if k in obs else None for v, k in self.past_keys.items()}
-        for v, frame in past.items():
-            if frame is not None and frame.shape != current[v].shape:
-                raise ValueError(f"{self.past_keys[v]!r} is {frame.shape}, its current frame "
-                                 f"{self.image_keys[v]!r} is {current[v].shape}")
-        prompt = obs[self.prompt_key]
-        if not isinstance(prompt, str) or not prompt.strip():
-            got = repr(prompt) if isinstance(prompt, str) else type(prompt).__name__
-            raise ValueError(f"{self.prompt_key!r} must be a str (not empty), got {got}")
-        reset = obs.get(RESET_KEY, False) or obs.get(EPISODE_START, False)
-        if not isinstance(reset, (bool, np.bool_)):
-            raise ValueError(f"{RESET_KEY!r} / {EPISODE_START!r} must be a bool, got {type(reset).__name__}")
-        return current, past, Observation({}, self._state(obs), prompt, self._noise(obs),
-                                          optional_count(obs, STEP_KEY, 0), self._prefix(obs), bool(reset),
-                                          optional_count(obs, STRIDE_KEY, 1))
-
-    def _image(self, obs: dict, key: str) -> np.ndarray:
-        image = obs[key]
-        if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
-            got = f"{image.dtype} {image.shape}" if isinstance(image, np.ndarray) else type(image).__name__
-            raise ValueError(f"{key!r} must be a (H, W, 3) uint8 image, got {got}")
-        h, w = image.shape[:2]
-        if min(h, w) < 1 or max(h, w) > self.max_image_side:
-            raise ValueError(f"{key!r} is {h} x {w}: each side must be 1 to {self.max_image_side} pixels")
-        return image
-
-    def _state(self, obs: dict) -> np.ndarray:
-        state = obs[self.state_key]
-        state = np.asarray(state) if isinstance(state, (list, tuple, np.ndarray)) else None
-        if state is None or state.dtype.kind not in "fiu" or state.shape != (self.state_dim,):
-            got = "not numeric" if state is None or state.dtype.kind not in "fiu" else f"shape {state.shape}"
-            raise ValueError(f"{self.state_key!r} must hold {self.state_dim} numbers, got {got}")
-        state = state.astype(np.float32)
-        if not np.isfinite(state).all():
-            raise ValueError(f"{self.state_key!r} holds non-finite values")
-        return state
-
-    def _noise(self, obs: dict) -> np.ndarray | None:
-        noise = obs.get(NOISE_KEY)
-        if noise is None:
-            return None
+        request = PolicyRequest.from_dict(message, self.keys)
+        for view in self.views:
+            key = self.keys.image_keys[view]
+            h, w = request.current(view).shape[:2]
+            if min(h, w) < 1 or max(h, w) > self.max_image_side:
+                raise ValueError(f"{key!r} is {h} x {w}: each side must be 1 to {self.max_image_side} pixels")
+        if request.state.shape != (self.state_dim,):
+            raise ValueError(f"{self.state_key!r} must hold {self.state_dim} numbers, got shape {request.state.shape}")
         shape = (self.chunk, self.action_dim)
-        if not isinstance(noise, np.ndarray) or noise.dtype.kind != "f" or noise.shape != shape:
-            got = f"{noise.dtype} {noise.shape}" if isinstance(noise, np.ndarray) else type(noise).__name__
-            raise ValueError(f"{NOISE_KEY!r} must be a float array of shape {shape}, got {got}")
-        noise = noise.astype(np.float32)
-        if not np.isfinite(noise).all():
-            raise ValueError(f"{NOISE_KEY!r} holds non-finite values (NaN or inf)")
-        return noise
-
-    def _prefix(self, obs: dict) -> ActionPrefix | None:
-        prefix = obs.get(PREFIX_KEY)
-        if prefix is None:
-            return None
-        expected = f"{{'actions': (P <= {self.chunk}, {self.action_dim}) floats, 'frozen_steps': int, 'max_guidance'}}"
-        try:
-            actions = prefix["actions"]
-            parsed = ActionPrefix(actions, int(prefix["frozen_steps"]), float(prefix["max_guidance"]))
-            ok = actions.dtype.kind == "f" and parsed.actions_PA.shape[0] <= self.chunk
-            ok = ok and parsed.actions_PA.shape[1] == self.action_dim and bool(np.isfinite(parsed.actions_PA).all())
-        except (TypeError, KeyError, ValueError, AttributeError, IndexError):
-            ok = False
-        if not ok:
-            raise ValueError(f"{PREFIX_KEY!r} must be {expected}")
-        return parsed
-
-
-def optional_count(obs: dict, key: str, low: int) -> int | None:
-    """An optional integer field >= ``low`` (``step``: a control-step count; ``replan_steps``: a stride)."""
-    value = obs.get(key)
-    if value is None:
-        return None
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) or value < low:
-        what = "a control-step count" if key == STEP_KEY else "a number of control steps"
-        raise ValueError(f"{key!r} must be {what} >= {low}, got {value!r}")
-    return int(value)
+        if request.noise is not None and request.noise.shape != shape:
+            raise ValueError(f"{NOISE_KEY!r} must be a float array of shape {shape}, got float {request.noise.shape}")
+        prefix = request.prefix
+        if prefix is not None and (len(prefix.actions_PA) > self.chunk
+                                   or prefix.actions_PA.shape[1] != self.action_dim):
+            raise ValueError(f"{PREFIX_KEY!r} must be {{'actions': (P <= {self.chunk}, {self.action_dim}) floats, "
+                             f"'frozen_steps': int, 'max_guidance'}}, got actions {prefix.actions_PA.shape}")
+        return request
 
 
 def pad_to_square(frame_HWC: np.ndarray) -> np.ndarray:
@@ -265,6 +203,7 @@ class FrameHistory:
         self.past_offset, self.call_stride = past_offset, call_stride
         self._frames: list[tuple[int, dict[str, np.ndarray]]] = []  # (step, view -> frame), oldest first
         self._prompt: str | None = None
+        self.episodes = 0  # episodes this connection has started (keys the server's noise of its requests)
 
     def reset(self) -> None:
         """Forget every stored frame: the next observation starts an episode."""
@@ -277,6 +216,7 @@ class FrameHistory:
             step = 0 if last is None or prompt != self._prompt else last + self.call_stride
         if last is not None and (step <= last or (prompt != self._prompt and step == 0)):
             self._frames = []  # a new episode
+        self.episodes += not self._frames
         self._prompt = prompt
         self._frames.append((step, {v: np.array(f, copy=True) for v, f in current.items()}))
         old = [i for i, (s, _) in enumerate(self._frames) if s <= step - self.past_offset]

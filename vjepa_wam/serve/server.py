@@ -17,6 +17,7 @@ import argparse
 import asyncio
 import hmac
 import http
+import itertools
 import logging
 import os
 import time
@@ -30,8 +31,10 @@ import torch
 
 from vjepa_wam.policy import WAMPolicy
 from vjepa_wam.policy.policy_config import PolicyConfig, add_embodiment_arguments
+from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.serve.protocol import (
     EPISODE_END,
+    EPISODE_KEY,
     MAX_IMAGE_SIDE,
     EPISODE_START,
     NOISE_KEY,
@@ -40,7 +43,6 @@ from vjepa_wam.serve.protocol import (
     STEP_KEY,
     STRIDE_KEY,
     FrameHistory,
-    Observation,
     ObservationSpec,
     control_message,
     optional_count,
@@ -81,6 +83,7 @@ def metadata(policy: WAMPolicy, spec: ObservationSpec, call_stride: int, limits:
         },
         "optional_keys": {
             STEP_KEY: "int control step", NOISE_KEY: f"({policy.chunk}, {policy.action_dim}) finite float32",
+            EPISODE_KEY: "str: keys the server's per-episode noise of a request without 'noise'",
             RESET_KEY: "bool: this observation starts an episode", STRIDE_KEY: "int >= 1: control steps per call",
             EPISODE_START: "bool (alone: a control message)", EPISODE_END: "bool (alone: a control message)",
         },
@@ -126,7 +129,7 @@ class ServerLimits:
 
 @dataclass
 class _Pending:
-    obs: Observation
+    request: PolicyRequest
     future: asyncio.Future
 
 
@@ -152,9 +155,9 @@ class Batcher:
         self.batches: list[int] = []  # sizes, for the benchmarks and tests
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="vjepa-wam-decide")
 
-    async def submit(self, obs: Observation) -> dict[str, Any]:
+    async def submit(self, request: PolicyRequest) -> dict[str, Any]:
         future = asyncio.get_running_loop().create_future()
-        self.queue.put_nowait(_Pending(obs, future))
+        self.queue.put_nowait(_Pending(request, future))
         return await future
 
     async def _collect(self) -> list[_Pending]:
@@ -180,7 +183,7 @@ class Batcher:
             batch = await self._collect()
             self.batches.append(len(batch))
             started = time.monotonic()
-            results = await loop.run_in_executor(self.worker, self.answer, [p.obs for p in batch])
+            results = await loop.run_in_executor(self.worker, self.answer, [p.request for p in batch])
             timing = {"infer_ms": (time.monotonic() - started) * 1e3, "batch": len(batch)}
             for p, result in zip(batch, results):
                 if p.future.done():
@@ -190,33 +193,27 @@ class Batcher:
                 else:
                     p.future.set_result({"actions": result, "server_timing": timing})
 
-    def answer(self, observations: list[Observation]) -> list[np.ndarray | Exception]:
-        """Per observation, its (K, A) chunk or the error that only it gets."""
+    def answer(self, requests: list[PolicyRequest]) -> list[np.ndarray | Exception]:
+        """Per request, its (K, A) chunk or the error that only it gets."""
         try:
-            chunks = self.infer(observations)
+            chunks = self.infer(requests)
         except Exception as err:  # noqa: BLE001 -- isolated below, reported to the offending client only
-            if len(observations) == 1:
+            if len(requests) == 1:
                 log.warning("a decision failed: %s: %s", type(err).__name__, err)
                 return [err]
-            log.warning("a batch of %d failed (%s: %s); deciding each alone", len(observations), type(err).__name__,
+            log.warning("a batch of %d failed (%s: %s); deciding each alone", len(requests), type(err).__name__,
                         err)
-            return [self.answer([o])[0] for o in observations]
+            return [self.answer([r])[0] for r in requests]
         return [c if np.isfinite(c).all() else
                 FloatingPointError("the policy's actions for this observation are not finite; none were sent")
                 for c in chunks]  # fmt: skip
 
-    def infer(self, observations: list[Observation]) -> list[np.ndarray]:
-        """One forward pass: (K, A) float32 raw action chunks, one per observation."""
+    def infer(self, requests: list[PolicyRequest]) -> list[np.ndarray]:
+        """One forward pass: (K, A) float32 raw action chunks, one per request (``WAMPolicy.answer``: the flow noise
+        is the request's own, else its episode's, drawn by the policy)."""
         policy = self.policy
-        pixels = torch.cat([policy.pixels(_video(o, policy.views)) for o in observations])
-        states = np.stack([o.state for o in observations])
-        noise = None
-        if any(o.noise_KA is not None for o in observations):
-            noise = torch.stack([torch.randn(policy.chunk, policy.action_dim) if o.noise_KA is None
-                                 else torch.from_numpy(o.noise_KA) for o in observations])
-        actions = policy.decide(pixels, states, [o.prompt for o in observations], noise,
-                                [o.prefix for o in observations])
-        return [a.astype(np.float32) for a in actions]
+        pixels = torch.cat([policy.pixels(_video(r, policy.views)) for r in requests])
+        return [a.astype(np.float32) for a in policy.answer(requests, pixels)]
 
 
 def _resized(frame_HWC: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -228,10 +225,10 @@ def _resized(frame_HWC: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return x[0].permute(1, 2, 0).round().clamp(0, 255).to(torch.uint8).numpy()
 
 
-def _video(obs: Observation, views: list[str]) -> torch.Tensor:
-    """(1, V, 2, C, H, W) uint8 of one observation (every frame at the first view's current size)."""
-    size = obs.frames[views[0]].shape[1:3]
-    clips = [np.stack([_resized(f, size) for f in obs.frames[v]]) for v in views]
+def _video(request: PolicyRequest, views: list[str]) -> torch.Tensor:
+    """(1, V, 2, C, H, W) uint8 of one request (every frame at the first view's current size)."""
+    size = request.frames[views[0]].shape[1:3]
+    clips = [np.stack([_resized(f, size) for f in request.frames[v]]) for v in views]
     return torch.from_numpy(np.stack(clips)).permute(0, 1, 4, 2, 3)[None].contiguous()
 
 
@@ -261,6 +258,7 @@ class PolicyServer:
         self.batcher = Batcher(policy, self.limits.max_batch, self.limits.batch_window_ms / 1e3)
         self.parser = ThreadPoolExecutor(max_workers=2, thread_name_prefix="vjepa-wam-parse")
         self.connections = 0
+        self._serials = itertools.count(1)
 
     def _process_request(self, connection, request):
         """``/healthz``, the connection cap and the API key, before the websocket handshake."""
@@ -283,6 +281,7 @@ class PolicyServer:
         peer, loop = ws.remote_address, asyncio.get_running_loop()
         log.info("connection from %s", peer)
         history = FrameHistory(self.policy.past_offset, self.call_stride)
+        serial = next(self._serials)
         self.connections += 1
         self.batcher.clients += 1
         try:
@@ -290,7 +289,7 @@ class PolicyServer:
             while True:
                 raw = await ws.recv()
                 try:  # unpacking, the checks and resizing off the event loop (a frame may be large)
-                    episode, obs = await loop.run_in_executor(self.parser, self._message, raw, history)
+                    episode, obs = await loop.run_in_executor(self.parser, self._message, raw, history, serial)
                 except ValueError as err:
                     log.warning("bad observation from %s: %s", peer, err)
                     await ws.send(f"ValueError: {err}")
@@ -314,8 +313,10 @@ class PolicyServer:
             self.batcher.clients -= 1
             log.info("connection from %s closed", peer)
 
-    def _message(self, raw: bytes | str, history: FrameHistory) -> tuple[str | None, Observation | None]:
-        """(episode event, observation) of a received message: a control message has no observation."""
+    def _message(self, raw: bytes | str, history: FrameHistory,
+                 serial: int = 0) -> tuple[str | None, PolicyRequest | None]:
+        """(episode event, request) of a received message of connection ``serial``: a control message has no
+        request."""
         if isinstance(raw, str):
             raise ValueError("expected a binary msgpack-numpy frame, got text")
         try:
@@ -326,7 +327,7 @@ class PolicyServer:
         if episode is not None or (isinstance(message, dict) and set(message) == {STRIDE_KEY}):
             self._negotiate(message, history)
             return episode, None
-        return None, self._observation(message, history)
+        return None, self._request(message, history, serial)
 
     def _negotiate(self, message: dict, history: FrameHistory) -> None:
         stride = optional_count(message, STRIDE_KEY, 1)
@@ -335,19 +336,25 @@ class PolicyServer:
         if message.get(RESET_KEY) or message.get(EPISODE_START) or message.get(EPISODE_END):
             history.reset()
 
-    def _observation(self, message: Any, history: FrameHistory) -> Observation:
-        current, past, obs = self.spec.parse(message)
+    def _request(self, message: Any, history: FrameHistory, serial: int) -> PolicyRequest:
+        """The checked request of an observation, its past frames supplied (sent, else the connection's history) and
+        its episode named (sent, else the connection's current episode)."""
+        request = self.spec.parse(message)
+        current = {v: request.current(v) for v in self.spec.views}
+        past = {v: request.past(v) for v in self.spec.views}
         if self.limits.resize == "pad":
             current = {v: pad_to_square(f) for v, f in current.items()}
             past = {v: None if f is None else pad_to_square(f) for v, f in past.items()}
-        if obs.stride is not None:
-            history.call_stride = obs.stride
-        if obs.reset:
+        if request.stride is not None:
+            history.call_stride = request.stride
+        if request.first:
             history.reset()
-        kept = history.past(current, obs.step, obs.prompt)
-        obs.frames = {v: np.stack([_resized(past[v] if past[v] is not None else kept[v], current[v].shape[:2]),
-                                   current[v]]) for v in current}
-        return obs
+        kept = history.past(current, request.step, request.instruction)
+        request.frames = {v: np.stack([_resized(past[v] if past[v] is not None else kept[v], current[v].shape[:2]),
+                                       current[v]]) for v in current}
+        if not request.episode_id:
+            request.episode_id = f"connection {serial} episode {history.episodes}"
+        return request
 
     async def serve(self, ready: asyncio.Future | None = None) -> None:
         from websockets.asyncio.server import serve
@@ -401,6 +408,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--max-connections", type=int, default=64, help="open connections at most")
     ap.add_argument("--max-image-side", type=int, default=MAX_IMAGE_SIDE, help="largest accepted image side (px)")
     ap.add_argument("--prompt-cache", type=int, default=256, help="instructions whose embedding is kept (LRU)")
+    ap.add_argument("--noise-seed", type=int, default=0,
+                    help="seed of the per-episode flow noise of requests that carry no 'noise' (keyed by their "
+                         "'episode_id', else by connection and episode)")
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     add_embodiment_arguments(ap)
     return ap
@@ -442,7 +452,7 @@ def load_policy(args: argparse.Namespace, run_config: dict | None = None) -> tup
     if run_config is not None:
         config = check_run_config(config, run_config, " ".join(args.config))
     config = with_embodiment(config, args)
-    policy = WAMPolicy.from_config(config, state, args.device, noise_seed=None, options=options,
+    policy = WAMPolicy.from_config(config, state, args.device, noise_seed=args.noise_seed, options=options,
                                    prompt_cache=args.prompt_cache)
     return policy, config, identity
 

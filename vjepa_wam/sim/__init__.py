@@ -4,13 +4,13 @@ Importing this package imports no simulator: adapters are registered by ``"modul
 (in worker subprocesses).  Entry points: :func:`list_episodes`, :func:`run_evaluation`, :func:`merge_results`.
 """
 
+from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.sim.base import (
     EnvSpec,
     EpisodeOutcome,
     EpisodeSpec,
     Observation,
     Policy,
-    PolicyRequest,
     SimEnv,
     available_envs,
     list_episodes,

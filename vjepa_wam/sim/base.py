@@ -30,8 +30,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from vjepa_wam.control.config import ActionPrefix, ControlConfig
+from vjepa_wam.control.config import ControlConfig
 from vjepa_wam.control.executor import ChunkExecutor, action_jerk
+from vjepa_wam.policy.request import PolicyRequest
 
 
 # -- data passed between simulator, worker and policy -------------------------------------------------
@@ -89,7 +90,9 @@ class EnvSpec:
 
 @dataclass
 class Observation:
-    """What a policy may see (never privileged simulator state).
+    """What a simulator renders at one step (never privileged simulator state): its output, not a request.
+    :func:`run_episode` turns two of them (the past and the current frame) into the one request type,
+    :class:`vjepa_wam.policy.request.PolicyRequest`.
 
     Args:
         images: camera -> (H, W, 3) uint8, in the model's orientation (LIBERO: rotated 180 degrees).
@@ -100,29 +103,6 @@ class Observation:
     images: dict[str, np.ndarray]
     state: np.ndarray
     instruction: str
-
-
-@dataclass
-class PolicyRequest:
-    """One worker asking for an action chunk.
-
-    Args:
-        frames: camera -> (2, H, W, 3) uint8: [the frame ``past_offset`` env steps earlier (the first frame
-            of the episode when not yet available), the current frame].
-        state: (S,) float32 raw proprioception at the current frame.
-        instruction: the task instruction.
-        episode_id: which episode this request belongs to.
-        prefix: real-time chunking (``control.mode: rtc``): the plan that runs while this request is in flight.
-        first: the first request of an attempt at the episode: the policy restarts the episode's noise generator, so
-            an episode run again after its worker was lost draws what a clean run of it draws.
-    """
-
-    frames: dict[str, np.ndarray]
-    state: np.ndarray
-    instruction: str
-    episode_id: str
-    prefix: ActionPrefix | None = None
-    first: bool = False
 
 
 class Policy(Protocol):

@@ -43,9 +43,10 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.control.config import ActionPrefix, ControlConfig
+from vjepa_wam.control.config import ControlConfig
 from vjepa_wam.io import write_video
-from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Policy, PolicyRequest, env_entry, list_episodes
+from vjepa_wam.policy.request import PolicyRequest, WireKeys
+from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Policy, env_entry, list_episodes
 from vjepa_wam.sim.results import append_result, is_lost, latest_records, merge_results, read_results, summarize
 from vjepa_wam.sim.worker import WorkerDied, WorkerProcess, query_env_spec
 
@@ -233,15 +234,11 @@ class _Evaluation:
         assert slot.episode is not None
         kind = message.get("type")
         if kind == "request":
+            request = PolicyRequest.from_dict(message["request"], WireKeys(message["views"]))
             if self.train_frames is not None:
-                check_render_size(message["frames"], self.train_frames)
+                check_render_size(request.frames, self.train_frames)
                 self.train_frames = None
-            prefix = message.get("prefix")
-            requests.append((slot, PolicyRequest(frames=message["frames"], state=message["state"],
-                                                 instruction=message["instruction"],
-                                                 episode_id=slot.episode.episode_id,
-                                                 prefix=None if prefix is None else ActionPrefix.from_dict(prefix),
-                                                 first=slot.fresh)))
+            requests.append((slot, request.replace(episode_id=slot.episode.episode_id, first=slot.fresh)))
             slot.fresh = False
         elif kind == "result":
             if message.get("video") is not None:

@@ -10,8 +10,9 @@ Parent -> worker: ``{"cmd": "episode", "target", "env_kwargs", "episode", "recor
 (``control``: a ``vjepa_wam.control.ControlConfig`` as a dict), ``{"cmd": "actions", "actions": (K, A)}``,
 ``{"cmd": "spec", "target", "env_kwargs"}`` (answered with ``{"type": "spec", "spec": EnvSpec fields}``),
 ``{"cmd": "close"}``.
-Worker -> parent: ``{"type": "request", "frames", "state", "instruction", "prefix"}`` (``prefix``: an
-``ActionPrefix`` as a dict, or None), then finally
+Worker -> parent: ``{"type": "request", "views", "request"}`` (``request``: a
+``vjepa_wam.policy.request.PolicyRequest`` in its wire form, ``to_dict()`` with openpi's keys for ``views``, the
+simulator's cameras in order), then finally
 ``{"type": "result", "success", "steps", "reason", "instruction", "seconds", "video", "jerk"}`` or
 ``{"type": "error", "stage", "error"}`` (``stage`` ``env``: the simulator could not be built; ``episode``: the
 simulator or the episode loop raised, e.g. on a malformed action chunk; the worker drops its env and stays usable).
@@ -131,9 +132,12 @@ class _Worker:
             env.close()
 
     def act(self, request: Any) -> np.ndarray:
-        self.send({"type": "request", "frames": request.frames, "state": request.state,
-                   "instruction": request.instruction,
-                   "prefix": None if request.prefix is None else request.prefix.to_dict()})
+        from vjepa_wam.policy.request import PolicyRequest, WireKeys
+
+        keys = WireKeys(tuple(request.frames))
+        wire = request.to_dict(keys)
+        PolicyRequest.from_dict(wire, keys)  # a malformed request fails its episode here, not the evaluation
+        self.send({"type": "request", "views": list(keys.views), "request": wire})
         reply = read_message(self.commands)
         if reply.get("cmd") == "close":
             raise _Closed
