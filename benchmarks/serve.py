@@ -39,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
 from vjepa_wam.policy import WAMPolicy  # noqa: E402
 from vjepa_wam.serve.protocol import packb, unpackb  # noqa: E402
-from vjepa_wam.sim.base import PolicyRequest  # noqa: E402
+from vjepa_wam.policy.request import PolicyRequest, WireKeys  # noqa: E402
 
 PROMPT = "reach the red cube"
 
@@ -107,11 +107,7 @@ class Client:
         self.meta = unpackb(self.conn.recv())
 
     def message(self, request: PolicyRequest) -> dict:
-        obs = {self.meta["state_key"]: request.state, self.meta["prompt_key"]: request.instruction}
-        for view in self.meta["views"]:
-            frames = request.frames[view]
-            obs[self.meta["image_keys"][view]], obs[self.meta["past_image_keys"][view]] = frames[1], frames[0]
-        return obs
+        return request.to_dict(WireKeys.from_metadata(self.meta))
 
     def infer(self, obs: dict) -> dict:
         self.conn.send(packb(obs))

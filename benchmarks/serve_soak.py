@@ -29,6 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import RESULTS, machine, write_json  # noqa: E402
 from benchmarks.serve import start_server, synthetic_export  # noqa: E402
+from vjepa_wam.policy.request import PolicyRequest, WireKeys  # noqa: E402
 from vjepa_wam.serve.protocol import packb, unpackb  # noqa: E402
 
 
@@ -40,9 +41,10 @@ def rss_mb(pid: int) -> float:
 
 
 def observation(meta: dict, rng: np.random.Generator, size: int, prompt: str = "reach the red cube") -> dict:
-    obs = {meta["image_keys"][v]: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for v in meta["views"]}
-    return {**obs, meta["state_key"]: rng.normal(size=meta["state_dim"]).astype(np.float32),
-            meta["prompt_key"]: prompt}
+    """An openpi client's observation: the current frame of every view (the server keeps the past ones)."""
+    frames = {v: rng.integers(0, 256, (size, size, 3), dtype=np.uint8) for v in meta["views"]}
+    request = PolicyRequest(frames, rng.normal(size=meta["state_dim"]).astype(np.float32), prompt)
+    return request.to_dict(WireKeys.from_metadata(meta))
 
 
 def connect(port: int):

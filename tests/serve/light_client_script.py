@@ -13,6 +13,7 @@ import numpy as np
 
 from vjepa_wam.control.config import ControlConfig
 from vjepa_wam.control.robot import RobotLoop
+from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.serve.client import PolicyClient, ServerError, with_step
 
 URL = f"ws://127.0.0.1:{int(sys.argv[1])}"
@@ -49,9 +50,18 @@ except ServerError as err:
 out["after_refusal"] = list(client.infer(observation(1))["actions"].shape)  # the connection reopened
 out["reconnects"] = client.reconnects
 
+
+
+def robot_observation(seed: int) -> PolicyRequest:
+    """What a robot observes: the current frame of each view, its state, the instruction."""
+    r = np.random.default_rng(seed)
+    frames = {v: r.integers(0, 256, (64, 64, 3), dtype=np.uint8) for v in ("agentview", "wrist")}
+    return PolicyRequest(frames, r.normal(size=8).astype(np.float32), "put the bowl on the plate")
+
+
 sent: list = []
 loop = RobotLoop.connect(URL, ControlConfig(mode="sync"), exec_steps=4, control_hz=50.0,
-                         observe=lambda: observation(len(sent)), send=sent.append)
+                         observe=lambda: robot_observation(len(sent)), send=sent.append)
 stats = loop.run(12)
 out["robot"] = {"steps": stats.steps, "requests": stats.requests, "finite": bool(np.isfinite(np.stack(sent)).all())}
 out["torch_imported"] = "torch" in sys.modules

@@ -118,3 +118,28 @@ def test_bad_arguments_and_a_port_in_use_are_one_line(policy, tmp_path):
         with pytest.raises(ValueError, match="cannot listen on 127.0.0.1:.*choose another --port") as info:
             asyncio.run(server.serve())
     assert "\n" not in str(info.value)
+
+
+def test_the_server_draws_missing_noise_from_the_policys_episode_noise(tiny_layout_checkpoint):
+    """A request without ``noise`` gets its episode's draw (the policy's EpisodeNoise): named by ``episode_id`` it
+    equals the in-process policy of the same seed, chunk after chunk; unnamed, each connection episode has its own."""
+    from vjepa_wam.policy.request import WireKeys
+    from vjepa_wam.serve.protocol import FrameHistory
+
+    local = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0)
+    served = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0)
+    server = PolicyServer(served, ObservationSpec(served.views, 8, 16, 7), port=0)
+    keys, history = WireKeys(tuple(served.views)), FrameHistory(served.past_offset, 4)
+    for round_ in range(2):  # the episode's first and second chunk
+        (request,) = requests(1, seed=round_)
+        request = request.replace(first=round_ == 0)
+        remote = server.batcher.infer([server._request(request.to_dict(keys), history, serial=1)])[0]
+        # measured: equal to ~1e-7 (the server preprocesses each request alone); the bound leaves room
+        np.testing.assert_allclose(remote, local.act([request])[0], rtol=0, atol=1e-5)
+    (request,) = requests(1)
+    anonymous = request.replace(episode_id="").to_dict(keys)
+    a = server._request(anonymous, FrameHistory(4, 4), serial=2)
+    b = server._request({**anonymous, "reset": True}, FrameHistory(4, 4), serial=3)
+    assert a.episode_id == "connection 2 episode 1" and b.episode_id == "connection 3 episode 1"
+    first, other = server.batcher.infer([a, b])
+    assert np.abs(first - other).max() > 1e-3  # two connections' episodes: two noise draws
