@@ -143,3 +143,16 @@ def test_the_server_draws_missing_noise_from_the_policys_episode_noise(tiny_layo
     assert a.episode_id == "connection 2 episode 1" and b.episode_id == "connection 3 episode 1"
     first, other = server.batcher.infer([a, b])
     assert np.abs(first - other).max() > 1e-3  # two connections' episodes: two noise draws
+
+
+def test_a_row_decided_again_after_its_batch_failed_keeps_its_noise_draw(tiny_layout_checkpoint):
+    from vjepa_wam.control import ActionPrefix
+
+    (request,) = requests(1)  # no noise of its own: the server draws its episode's
+    expected = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0).act([request])[0]
+    seeded = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0)
+    wrong_plan = ActionPrefix(np.zeros((4, 3)), 0, 1.0)  # 3 action dims, not 7: fails after the noise is drawn
+    good, bad = Batcher(seeded, 4, 0.0).answer([request, observation(1, prefix=wrong_plan)])
+    assert isinstance(bad, Exception) and not isinstance(good, Exception)
+    # the episode's first draw, not a second one: equal to rounding (the server preprocesses each row alone)
+    np.testing.assert_allclose(good, expected, rtol=0, atol=1e-5)

@@ -194,7 +194,11 @@ class Batcher:
                     p.future.set_result({"actions": result, "server_timing": timing})
 
     def answer(self, requests: list[PolicyRequest]) -> list[np.ndarray | Exception]:
-        """Per request, its (K, A) chunk or the error that only it gets."""
+        """Per request, its (K, A) chunk or the error that only it gets (its noise is drawn once, before: a row
+        decided again alone after its batch failed gets the same draw)."""
+        noise = self.policy.noise_for(requests)
+        if noise is not None:
+            requests = [r.replace(noise=n.numpy()) for r, n in zip(requests, noise)]
         try:
             chunks = self.infer(requests)
         except Exception as err:  # noqa: BLE001 -- isolated below, reported to the offending client only
