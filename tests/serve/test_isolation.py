@@ -14,7 +14,8 @@ import torch
 from tests.serve.test_policy import requests
 from vjepa_wam.policy import WAMPolicy
 from vjepa_wam.policy.policy_config import read_checkpoint
-from vjepa_wam.serve.protocol import Observation, ObservationSpec
+from vjepa_wam.policy.request import PolicyRequest
+from vjepa_wam.serve.protocol import ObservationSpec
 from vjepa_wam.serve.server import Batcher, PolicyServer, build_parser, check_arguments
 
 
@@ -23,11 +24,10 @@ def policy(tiny_layout_checkpoint) -> WAMPolicy:
     return WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=None)
 
 
-def observation(seed: int, **changes) -> Observation:
+def observation(seed: int, **changes) -> PolicyRequest:
     (request,) = requests(1, seed=seed)
     noise = np.random.default_rng(seed).normal(size=(16, 7)).astype(np.float32)
-    return Observation(**{"frames": request.frames, "state": request.state, "prompt": request.instruction,
-                          "noise_KA": noise, **changes})
+    return request.replace(**{"noise": noise, **changes})
 
 
 def test_a_failing_row_is_retried_alone_and_only_it_gets_the_error(policy):
@@ -36,7 +36,7 @@ def test_a_failing_row_is_retried_alone_and_only_it_gets_the_error(policy):
     alone = batcher.answer([good])[0]
     empty = {v: np.zeros((2, 0, 0, 3), np.uint8) for v in policy.views}  # what the checks refuse, forced in here
     nan_noise = np.full((16, 7), np.nan, np.float32)
-    results = batcher.answer([good, observation(1, frames=empty), observation(2, noise_KA=nan_noise)])
+    results = batcher.answer([good, observation(1, frames=empty), observation(2, noise=nan_noise)])
     np.testing.assert_allclose(results[0], alone, atol=0, rtol=0)  # decided alone after the batch failed
     assert isinstance(results[1], RuntimeError) and "greater than 0" in str(results[1])
     assert isinstance(results[2], FloatingPointError) and "not finite" in str(results[2])
@@ -118,3 +118,41 @@ def test_bad_arguments_and_a_port_in_use_are_one_line(policy, tmp_path):
         with pytest.raises(ValueError, match="cannot listen on 127.0.0.1:.*choose another --port") as info:
             asyncio.run(server.serve())
     assert "\n" not in str(info.value)
+
+
+def test_the_server_draws_missing_noise_from_the_policys_episode_noise(tiny_layout_checkpoint):
+    """A request without ``noise`` gets its episode's draw (the policy's EpisodeNoise): named by ``episode_id`` it
+    equals the in-process policy of the same seed, chunk after chunk; unnamed, each connection episode has its own."""
+    from vjepa_wam.policy.request import WireKeys
+    from vjepa_wam.serve.protocol import FrameHistory
+
+    local = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0)
+    served = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0)
+    server = PolicyServer(served, ObservationSpec(served.views, 8, 16, 7), port=0)
+    keys, history = WireKeys(tuple(served.views)), FrameHistory(served.past_offset, 4)
+    for round_ in range(2):  # the episode's first and second chunk
+        (request,) = requests(1, seed=round_)
+        request = request.replace(first=round_ == 0)
+        remote = server.batcher.infer([server._request(request.to_dict(keys), history, serial=1)])[0]
+        # measured: equal to ~1e-7 (the server preprocesses each request alone); the bound leaves room
+        np.testing.assert_allclose(remote, local.act([request])[0], rtol=0, atol=1e-5)
+    (request,) = requests(1)
+    anonymous = request.replace(episode_id="").to_dict(keys)
+    a = server._request(anonymous, FrameHistory(4, 4), serial=2)
+    b = server._request({**anonymous, "reset": True}, FrameHistory(4, 4), serial=3)
+    assert a.episode_id == "connection 2 episode 1" and b.episode_id == "connection 3 episode 1"
+    first, other = server.batcher.infer([a, b])
+    assert np.abs(first - other).max() > 1e-3  # two connections' episodes: two noise draws
+
+
+def test_a_row_decided_again_after_its_batch_failed_keeps_its_noise_draw(tiny_layout_checkpoint):
+    from vjepa_wam.control import ActionPrefix
+
+    (request,) = requests(1)  # no noise of its own: the server draws its episode's
+    expected = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0).act([request])[0]
+    seeded = WAMPolicy.from_checkpoint(tiny_layout_checkpoint, noise_seed=0)
+    wrong_plan = ActionPrefix(np.zeros((4, 3)), 0, 1.0)  # 3 action dims, not 7: fails after the noise is drawn
+    good, bad = Batcher(seeded, 4, 0.0).answer([request, observation(1, prefix=wrong_plan)])
+    assert isinstance(bad, Exception) and not isinstance(good, Exception)
+    # the episode's first draw, not a second one: equal to rounding (the server preprocesses each row alone)
+    np.testing.assert_allclose(good, expected, rtol=0, atol=1e-5)
