@@ -37,17 +37,18 @@ trainer:
 model:
   class_path: vjepa_wam.modules.WorldActionTraining
   init_args:
-    encoder: vjepa2_1_tiny_p16
-    text_encoder: minilm_l6
-    views: [agentview]
-    context_tubelets: 1
-    future_tubelets: 2
-    state_dim: 8
-    action_dim: 7
-    chunk: 16
-    euler_steps: 10
-    predictor: {depth: 3, dim: 96, heads: 4, head_dim: 24, mlp_ratio: 4.0, cond_heads: 4}
-    expert: {depth: 3, dim: 64, heads: 4, head_dim: 24, cond_heads: 2, mlp_hidden: 256, time_embed_dim: 64}
+    wam:
+      encoder: vjepa2_1_tiny_p16
+      text_encoder: minilm_l6
+      views: [agentview]
+      context_tubelets: 1
+      future_tubelets: 2
+      state_dim: 8
+      action_dim: 7
+      chunk: 16
+      euler_steps: 10
+      predictor: {depth: 3, dim: 96, heads: 4, head_dim: 24, mlp_ratio: 4.0, cond_heads: 4}
+      expert: {depth: 3, dim: 64, heads: 4, head_dim: 24, cond_heads: 2, mlp_hidden: 256, time_embed_dim: 64}
     optimizer:
       class_path: torch.optim.AdamW
       init_args: {lr: 2.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}

@@ -23,21 +23,22 @@ trainer:
 model:
   class_path: vjepa_wam.modules.WorldActionTraining
   init_args:
-    encoder: vjepa2_1_vitl16
-    encoder_weights: null          # path to vjepa2_1_vitl_dist_vitG_384.pt
-    image_size: 224
-    text_encoder: t5_v1_1_xxl
-    text_encoder_path: null        # local T5 v1.1 XXL directory or hub id
-    views: [agentview, wrist]
-    context_tubelets: 1
-    future_tubelets: 4
-    state_dim: 8
-    action_dim: 7
-    chunk: 32
+    wam:
+      encoder: vjepa2_1_vitl16
+      encoder_weights: null          # path to vjepa2_1_vitl_dist_vitG_384.pt
+      image_size: 224
+      text_encoder: t5_v1_1_xxl
+      text_encoder_path: null        # local T5 v1.1 XXL directory or hub id
+      views: [agentview, wrist]
+      context_tubelets: 1
+      future_tubelets: 4
+      state_dim: 8
+      action_dim: 7
+      chunk: 32
+      euler_steps: 10
+      predictor: {depth: 24, dim: 1024, heads: 16, head_dim: 64, mlp_ratio: 4.0, cond_heads: 16, future_queries: true}
+      expert: {depth: 24, dim: 512, heads: 16, head_dim: 64, cond_heads: 8, mlp_hidden: 2048}
     lambda_future: 1.0
-    euler_steps: 10
-    predictor: {depth: 24, dim: 1024, heads: 16, head_dim: 64, mlp_ratio: 4.0, cond_heads: 16, future_queries: true}
-    expert: {depth: 24, dim: 512, heads: 16, head_dim: 64, cond_heads: 8, mlp_hidden: 2048}
     optimizer:
       class_path: torch.optim.AdamW
       init_args: {lr: 1.0e-4, betas: [0.9, 0.95], weight_decay: 0.01}

@@ -35,11 +35,12 @@ trainer:
         video_episodes: 2
 model:
   init_args:
-    encoder: vjepa2_1_tiny_p16_sim
-    image_size: 64
-    text_encoder: minilm_l6
-    predictor: {depth: 3, dim: 96, heads: 4, head_dim: 24, mlp_ratio: 4.0, cond_heads: 4, future_queries: true}
-    expert: {depth: 3, dim: 64, heads: 4, head_dim: 24, cond_heads: 2, mlp_hidden: 256, time_embed_dim: 64}
+    wam:
+      encoder: vjepa2_1_tiny_p16_sim
+      image_size: 64
+      text_encoder: minilm_l6
+      predictor: {depth: 3, dim: 96, heads: 4, head_dim: 24, mlp_ratio: 4.0, cond_heads: 4, future_queries: true}
+      expert: {depth: 3, dim: 64, heads: 4, head_dim: 24, cond_heads: 2, mlp_hidden: 256, time_embed_dim: 64}
     optimizer:
       class_path: torch.optim.AdamW
       init_args: {lr: 2.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}

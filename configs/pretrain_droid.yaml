@@ -18,14 +18,15 @@ trainer:
 model:
   class_path: vjepa_wam.modules.PredictorPretraining
   init_args:
-    encoder: vjepa2_1_vitl16
-    image_size: 256
-    text_encoder: t5_v1_1_xxl
-    views: [exterior_1_left, wrist_left]
-    context_tubelets: 1
-    future_tubelets: 4
-    state_dim: 8
-    predictor: {depth: 24, dim: 1024, heads: 16, head_dim: 64, cond_heads: 16, future_queries: true}
+    wam:
+      encoder: vjepa2_1_vitl16
+      image_size: 256
+      text_encoder: t5_v1_1_xxl
+      views: [exterior_1_left, wrist_left]
+      context_tubelets: 1
+      future_tubelets: 4
+      state_dim: 8
+      predictor: {depth: 24, dim: 1024, heads: 16, head_dim: 64, cond_heads: 16, future_queries: true}
     warmup_steps: 5000
     optimizer:
       class_path: torch.optim.AdamW

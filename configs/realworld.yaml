@@ -13,17 +13,18 @@ trainer:
 model:
   class_path: vjepa_wam.modules.WorldActionTraining
   init_args:
-    encoder: vjepa2_1_vitl16
-    image_size: 256
-    text_encoder: t5_v1_1_xxl
-    views: [head, left_wrist, right_wrist, third_person]
-    context_tubelets: 1
-    future_tubelets: 4
-    state_dim: 16
-    action_dim: 16
-    chunk: 32
-    predictor: {depth: 24, dim: 1024, heads: 16, head_dim: 64, cond_heads: 16}
-    expert: {depth: 24, dim: 512, heads: 16, head_dim: 64, cond_heads: 8, mlp_hidden: 2048}
+    wam:
+      encoder: vjepa2_1_vitl16
+      image_size: 256
+      text_encoder: t5_v1_1_xxl
+      views: [head, left_wrist, right_wrist, third_person]
+      context_tubelets: 1
+      future_tubelets: 4
+      state_dim: 16
+      action_dim: 16
+      chunk: 32
+      predictor: {depth: 24, dim: 1024, heads: 16, head_dim: 64, cond_heads: 16}
+      expert: {depth: 24, dim: 512, heads: 16, head_dim: 64, cond_heads: 8, mlp_hidden: 2048}
 data:
   class_path: vjepa_wam.data.datamodules.JointDataModule
   init_args:

@@ -224,7 +224,7 @@ class Pipeline:
         self.timed("convert", self.convert)
         self.timed("policy", self.train_eval, "policy")
         if self.args.controls:
-            self.timed("blind", self.train_eval, "blind", ["--model.init_args.blind", "true"])
+            self.timed("blind", self.train_eval, "blind", ["--model.init_args.wam.blind", "true"])
             self.timed("swap", self.swap)
             self.timed("expert_init", self.expert_init)
         return self.write_results()

@@ -67,13 +67,27 @@ def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
     assert cfg["model"]["init_args"]["encoder"] == demo.ENCODER and "encoder" not in cfg["data"]["init_args"]
 
 
-def test_shipped_configs_set_linked_fields_in_the_model_section_only():
-    """The data section follows them by argument link: one place per fact."""
+def test_shipped_configs_set_the_model_settings_in_the_model_section_only():
+    """The data section follows ``model.init_args.wam`` by argument link: one place per fact; no config keeps a model
+    field flat (the layout before ``wam``)."""
     import yaml
 
-    from vjepa_wam.cli import LINKED
+    from vjepa_wam.cli import check_config_layout
 
     for path in sorted((REPO / "configs").rglob("*.yaml")):
-        cfg = yaml.safe_load(path.read_text()) or {}
-        data = (cfg.get("data") or {}).get("init_args") or {}
-        assert not set(data) & set(LINKED), f"{path}: {sorted(set(data) & set(LINKED))} belong to the model section"
+        check_config_layout(yaml.safe_load(path.read_text()) or {}, str(path))
+
+
+def test_an_old_flat_model_key_is_refused_naming_the_new_one(tmp_path):
+    from vjepa_wam.cli import check_argument_layout
+
+    with pytest.raises(ValueError, match=r"model.init_args.chunk is no longer a key: the model's settings live in "
+                                         r"model.init_args.wam \(write model.init_args.wam.chunk\)"):
+        check_argument_layout(["fit", "--config", str(REPO / "configs/tiny/joint.yaml"), "--model.init_args.chunk", "8"])  # noqa: E501
+    old = tmp_path / "old.yaml"
+    old.write_text("model:\n  class_path: vjepa_wam.modules.WorldActionTraining\n  init_args: {encoder: x, views: [a]}\n")  # noqa: E501
+    with pytest.raises(ValueError, match=r"old.yaml: model.init_args.encoder is no longer a key: .*write "
+                                         r"model.init_args.wam.encoder; also move \['views'\]"):
+        check_argument_layout(["fit", "--config", str(old)])
+    check_argument_layout(["fit", "--config", str(REPO / "configs/encoder_pretrain/vjepa2_tiny.yaml"),
+                           "--model.init_args.encoder", "vjepa2_tiny"])  # another module's own encoder argument

@@ -73,7 +73,7 @@ def test_the_walk_finds_the_configured_classes():
     names = {c.__name__ for c in CLASSES}
     assert {"WorldActionTraining", "PredictorPretraining", "EncoderPretraining", "JointDataModule",
             "TinySyntheticDataModule", "VideoCorpusDataModule", "RolloutEvaluation", "TimeBudget", "PredictorConfig",
-            "ActionExpertConfig", "ControlConfig", "OneEuroConfig", "PolicyConfig"} <= names
+            "ActionExpertConfig", "ControlConfig", "OneEuroConfig", "PolicyConfig", "WAMConfig"} <= names
 
 
 @pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.__name__)
@@ -109,7 +109,7 @@ REQUIRED = {"TimeBudget": {"seconds": 1.0, "dirpath": "ckpt"}, "WAMDataModule": 
             "JointDataModule": {"root": "data/root"}, "PretrainDataModule": {"root": "data/root"},
             "TinySyntheticDataModule": {"root": "data/root"}}
 #: checked by their owners (the stage modules, PolicyConfig.checked), not when built alone
-CHECKED_BY_OWNER = ("PredictorConfig", "ActionExpertConfig", "PolicyConfig")
+CHECKED_BY_OWNER = ("PredictorConfig", "ActionExpertConfig", "PolicyConfig", "WAMConfig")
 CASES = [(cls, name, s) for cls in CLASSES if cls.__name__ not in CHECKED_BY_OWNER
          for name, s in declared(cls).items()
          if isinstance(s, (Range, OneOf)) and name in fields(cls) and (cls.__name__, name) not in FORCED]
@@ -120,8 +120,8 @@ def test_an_out_of_range_value_stops_construction_naming_the_field(cls, name, se
     monkeypatch.chdir(tmp_path)
     bad = _outside(setting) if isinstance(setting, Range) else "no-such-choice"
     kwargs = {**REQUIRED.get(cls.__name__, {}), name: bad}
-    if cls.__name__ == "EncoderPretraining" or issubclass(cls, L.LightningModule):
-        kwargs.setdefault("encoder", "vjepa2_1_tiny_p16" if cls.__name__ == "EncoderPretraining" else "vjepa2_1_tiny")
+    if cls.__name__ == "EncoderPretraining":
+        kwargs.setdefault("encoder", "vjepa2_1_tiny_p16")
     with pytest.raises(SettingError, match=rf"\.{name} {bad!r}: expected "):
         cls(**kwargs)
 
@@ -130,7 +130,10 @@ def test_nested_fields_are_named_by_their_path():
     from vjepa_wam.models import PredictorConfig
     from vjepa_wam.modules import WorldActionTraining
 
-    with pytest.raises(SettingError, match=r"^model\.init_args\.predictor\.depth 0: expected an integer >= 1"):
-        WorldActionTraining(encoder="vjepa2_1_tiny", text_encoder="tiny_text", predictor=PredictorConfig(depth=0))
-    with pytest.raises(SettingError, match=r"^model\.init_args\.euler_steps -3: expected an integer >= 1 \(Euler"):
-        WorldActionTraining(encoder="vjepa2_1_tiny", text_encoder="tiny_text", euler_steps=-3)
+    from vjepa_wam.models.config import WAMConfig
+
+    tiny = {"encoder": "vjepa2_1_tiny", "text_encoder": "tiny_text"}
+    with pytest.raises(SettingError, match=r"^model\.init_args\.wam\.predictor\.depth 0: expected an integer >= 1"):
+        WorldActionTraining(wam=WAMConfig(**tiny, predictor=PredictorConfig(depth=0)))
+    with pytest.raises(SettingError, match=r"^model\.init_args\.wam\.euler_steps -3: expected an integer >= 1 \(Eul"):
+        WorldActionTraining(wam=WAMConfig(**tiny, euler_steps=-3))

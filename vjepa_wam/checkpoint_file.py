@@ -28,9 +28,11 @@ def _allowed_globals() -> list:
     """Classes a checkpoint's hyper-parameters may hold when a stage module was built in Python."""
     from vjepa_wam.control.config import ControlConfig, OneEuroConfig
     from vjepa_wam.models.action_expert import ActionExpertConfig
+    from vjepa_wam.models.config import WAMConfig
     from vjepa_wam.models.predictor import PredictorConfig
 
-    return [PredictorConfig, ActionExpertConfig, ControlConfig, OneEuroConfig, pathlib.PosixPath, pathlib.WindowsPath]
+    return [WAMConfig, PredictorConfig, ActionExpertConfig, ControlConfig, OneEuroConfig, pathlib.PosixPath,
+            pathlib.WindowsPath]
 
 
 def _not_an_archive(path: Path, head: bytes) -> str:

@@ -4,10 +4,12 @@
 same stage, and initializes the predictor (fresh action expert, step 0) when X is a predictor-pretraining
 checkpoint; anything else is one clear error.
 
-One place per fact: the model section owns the encoder identity (name, weights, image size), the text encoder, the
-views and their order and the chunk; the data section follows them through argument links (:data:`LINKED`), so
-``--model.init_args.encoder NAME`` alone swaps the encoder everywhere.  A data-section value for a linked field that
-differs from the model's is refused before anything is built (the link would otherwise replace it silently).
+One place per fact: the model's settings are one object, ``model.init_args.wam``
+(:class:`~vjepa_wam.models.config.WAMConfig`: the encoder identity, the text encoder, the views and their order, the
+chunk, ...); the data section receives the same object through an argument link, so
+``--model.init_args.wam.encoder NAME`` alone swaps the encoder everywhere.  A data-section ``wam`` (or one of the
+model's fields written flat in either section, the layout before ``wam``) is refused before anything is built,
+naming the key to use.
 """
 
 from __future__ import annotations
@@ -21,12 +23,18 @@ from pathlib import Path
 
 import yaml
 
-from vjepa_wam.modules.base import CKPT_KEY
 from vjepa_wam.io import DataError
+from vjepa_wam.modules.base import CKPT_KEY, WAM_SECTION
 
 EXTRA_COMMANDS = ("info", "encoders", "serve", "export")
-#: model.init_args fields that data.init_args follows (the data section never sets them itself)
-LINKED = ("encoder", "encoder_weights", "image_size", "text_encoder", "views", "chunk")
+
+
+def wam_fields() -> tuple[str, ...]:
+    import dataclasses
+
+    from vjepa_wam.models.config import WAMConfig
+
+    return tuple(f.name for f in dataclasses.fields(WAMConfig))
 
 
 def _load_yaml_configs(paths: list[str]) -> dict:
@@ -44,6 +52,16 @@ def _load_yaml_configs(paths: list[str]) -> dict:
             raise FileNotFoundError(f"config file not found: {p}")
         cfg = merge(cfg, yaml.safe_load(Path(p).read_text()) or {})
     return cfg
+
+
+def wam_of_configs(paths: list[str]):
+    """The :class:`~vjepa_wam.models.config.WAMConfig` that the YAML configs (merged, later wins) give the model:
+    their ``model.init_args.wam`` over the defaults."""
+    from vjepa_wam.models.config import as_wam_config
+
+    cfg = _load_yaml_configs([str(p) for p in paths])
+    check_config_layout(cfg, " ".join(str(p) for p in paths))
+    return as_wam_config(((cfg.get("model") or {}).get("init_args") or {}).get("wam"), f"{paths}: {WAM_SECTION}")
 
 
 def build_module_from_config(paths: list[str], device: str = "meta"):
@@ -68,16 +86,17 @@ def count_info(paths: list[str]) -> dict:
     from vjepa_wam.encoders import build_encoder
     from vjepa_wam.encoders.registry import parameter_count
 
+    check_config_layout(_load_yaml_configs(paths), str(paths))
     module = build_module_from_config(paths)
     n = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
     g = module.geometry
     predictor = module.model.predictor if hasattr(module, "model") else module.predictor
     expert = module.model.expert if hasattr(module, "model") else None
-    enc = parameter_count(build_encoder(module.hparams.encoder, device="meta"))
+    enc = parameter_count(build_encoder(module.wam.encoder, device="meta"))
     trainable = sum(p.numel() for p in module.parameters() if p.requires_grad)
     return {
         "encoder": enc,
-        "encoder_name": module.hparams.encoder,
+        "encoder_name": module.wam.encoder,
         "predictor": n(predictor),
         "action_expert": n(expert) if expert is not None else 0,
         "trainable": trainable,
@@ -145,18 +164,65 @@ def _flag_value(args: list[str], i: int) -> tuple[str, str | None]:
     return name, inline if eq else (args[i + 1] if i + 1 < len(args) else None)
 
 
-def data_section_links(args: list[str]) -> dict[str, tuple[object, str]]:
-    """Linked fields that the configs or flags in ``args`` set in the data section: field -> (value, where)."""
-    given: dict[str, tuple[object, str]] = {}
-    for i, arg in enumerate(args):
+def check_config_layout(cfg: dict, where: str) -> None:
+    """Refuse a model field written flat (``model.init_args.encoder``, the layout before ``wam``) or a data-section
+    ``wam`` / model field (the data section follows the model's ``wam``), naming the key to use."""
+    fields = wam_fields()
+    if not _is_stage_module((cfg.get("model") or {}).get("class_path") if isinstance(cfg.get("model"), dict) else None):
+        return
+    model = ((cfg.get("model") or {}).get("init_args") or {}) if isinstance(cfg.get("model"), dict) else {}
+    data = ((cfg.get("data") or {}).get("init_args") or {}) if isinstance(cfg.get("data"), dict) else {}
+    flat = [k for k in fields if k in model]
+    if flat:
+        rest = f"; also move {flat[1:]}" if flat[1:] else ""
+        raise ValueError(f"{where}: model.init_args.{flat[0]} is no longer a key: the model's settings live in "
+                         f"{WAM_SECTION} (write {WAM_SECTION}.{flat[0]}{rest})")
+    theirs = [k for k in ("wam", *fields) if k in data]
+    if theirs:
+        raise ValueError(f"{where}: data.init_args.{theirs[0]}: the data section follows the model's settings "
+                         f"({WAM_SECTION}, linked): set {WAM_SECTION}"
+                         f"{'' if theirs[0] == 'wam' else '.' + theirs[0]} instead, and drop data.init_args."
+                         f"{theirs[0]}")
+
+
+def _is_stage_module(class_path: str | None) -> bool:
+    """Whether a ``model.class_path`` (None: not given, a fragment) names a stage module taking ``wam``."""
+    if not class_path:
+        return True
+    from jsonargparse._util import import_object
+
+    from vjepa_wam.modules.base import StageModule
+
+    try:
+        cls = import_object(class_path if "." in class_path else f"vjepa_wam.modules.{class_path}")
+    except (ImportError, AttributeError, ValueError):
+        return True  # jsonargparse names an unknown class itself
+    return isinstance(cls, type) and issubclass(cls, StageModule)
+
+
+def check_argument_layout(args: list[str]) -> None:
+    """:func:`check_config_layout` over the ``--config`` files and the flags of a command line."""
+    configs, class_path = [], None
+    for i in range(len(args)):
         name, value = _flag_value(args, i)
         if name in ("-c", "--config") and value and Path(value).is_file():
-            init = ((yaml.safe_load(Path(value).read_text()) or {}).get("data") or {}).get("init_args") or {}
-            given |= {k: (init[k], value) for k in LINKED if k in init}
-        for prefix in ("--data.init_args.", "--data."):
-            if arg.startswith(prefix) and name[len(prefix):] in LINKED and value is not None:
-                given[name[len(prefix):]] = (yaml.safe_load(value), "the command line")
-    return given
+            configs.append((yaml.safe_load(Path(value).read_text()) or {}, value))
+            model = configs[-1][0].get("model")
+            class_path = (model.get("class_path") if isinstance(model, dict) else None) or class_path
+        elif name in ("--model", "--model.class_path") and value and not value.endswith((".yaml", ".yml")):
+            class_path = value
+    if not _is_stage_module(class_path):
+        return
+    for cfg, where in configs:
+        cfg = dict(cfg, model={**cfg["model"], "class_path": None}) if isinstance(cfg.get("model"), dict) else cfg
+        check_config_layout(cfg, where)
+    for i in range(len(args)):
+        name, value = _flag_value(args, i)
+        for section in ("model", "data"):
+            for prefix in (f"--{section}.init_args.", f"--{section}."):
+                key = name[len(prefix):] if name.startswith(prefix) else ""
+                if key.split(".")[0] in ("wam", *wam_fields()) and not (section == "model" and key.startswith("wam")):
+                    check_config_layout({section: {"init_args": {key.split(".")[0]: value}}}, "the command line")
 
 
 def _own_error(err: BaseException) -> BaseException | None:
@@ -176,18 +242,15 @@ def _own_error(err: BaseException) -> BaseException | None:
 def _make_cli_class():
     from lightning.pytorch.cli import LightningCLI
 
-    from vjepa_wam.modules.base import model_views
-
     class VJepaCLI(LightningCLI):
         """LightningCLI with the data section linked to the model's and predictor transfer through ``--ckpt_path``."""
 
         def add_arguments_to_parser(self, parser) -> None:
-            for key in LINKED:
-                compute = {"compute_fn": model_views} if key == "views" else {}
-                parser.link_arguments(f"model.init_args.{key}", f"data.init_args.{key}", apply_on="parse", **compute)
+            parser.link_arguments(WAM_SECTION, "data.init_args.wam", apply_on="parse")
 
         def parse_arguments(self, parser, args) -> None:
-            self._raw_args = [str(a) for a in (sys.argv[1:] if args is None else args)]
+            raw = [str(a) for a in (sys.argv[1:] if args is None else args)]
+            check_argument_layout(raw)
             super().parse_arguments(parser, args)
 
         def instantiate_classes(self) -> None:
@@ -199,20 +262,6 @@ def _make_cli_class():
                 if ours is None or ours is err:
                     raise
                 raise ours from None
-
-        def before_instantiate_classes(self) -> None:
-            """Refuse a data-section value for a linked field that differs from the model's (it would be replaced)."""
-            cfg = self.config[self.subcommand] if self.subcommand else self.config
-            model_args = cfg.model.get("init_args") or {}
-            for key, (value, where) in data_section_links(getattr(self, "_raw_args", [])).items():
-                ours = model_views(model_args.get("views")) if key == "views" else model_args.get(key)
-                theirs = model_views(value) if key == "views" else value
-                if key in model_args and theirs != ours:
-                    raise ValueError(
-                        f"data.init_args.{key} {value!r} ({where}) differs from model.init_args.{key} {ours!r}: the "
-                        f"data section follows the model section; set --model.init_args.{key} instead, and drop "
-                        f"data.init_args.{key}"
-                    )
 
         def _parse_ckpt_path(self) -> None:
             """Lightning re-applies a checkpoint's hyper-parameters; only for a same-stage resume."""

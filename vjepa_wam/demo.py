@@ -32,12 +32,14 @@ from pathlib import Path
 
 import yaml
 
+from vjepa_wam.cli import wam_of_configs
 from vjepa_wam.io import write_json_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
-ENCODER, TEXT_ENCODER = "vjepa2_1_tiny_p16", "minilm_l6"  # as in configs/demo.yaml
-CLIP_OFFSETS, CHUNK = ("-4", "0", "4", "8", "12", "16"), "16"
+WAM = wam_of_configs([DEMO_CONFIG])  # the model's settings, read from configs/demo.yaml (declared there only)
+ENCODER, TEXT_ENCODER, CHUNK = WAM.encoder, WAM.text_encoder, str(WAM.chunk)
+CLIP_OFFSETS = ("-4", "0", "4", "8", "12", "16")
 EPISODES = 450  # expert demonstrations: 225 scenes, each with both instructions
 EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)
 SHIFT_EPISODES = 4  # demo_shift episodes per instruction and level: 24 per category, 24 unshifted
@@ -192,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         shutil.rmtree(out / "runs")
     start, log = time.monotonic(), []
     prepare_data(data_root, data_root.parent / "raw", args.episodes, log)
-    overrides = ["--model.init_args.blind", "true"] if args.blind else []
+    overrides = ["--model.init_args.wam.blind", "true"] if args.blind else []
     eval_episodes = args.eval_episodes if args.eval_episodes is not None or not args.shift else SHIFT_EPISODES
     results = train_and_evaluate(data_root, out, log, overrides, args.max_steps, eval_episodes,
                                  "demo_shift" if args.shift else None)

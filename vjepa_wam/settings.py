@@ -6,13 +6,13 @@ control and serving configs) declares, in its class attribute ``SETTINGS``, one 
 * :class:`Range`: a number in ``[lo, hi]`` (either end open or absent), an integer where ``integer``, finite
   always; ``optional`` admits None;
 * :class:`OneOf`: one of a fixed set of values;
-* :class:`Nested`: a config object whose own ``SETTINGS`` apply (``model.init_args.predictor.depth``);
+* :class:`Nested`: a config object whose own ``SETTINGS`` apply (``model.init_args.wam.predictor.depth``);
 * :class:`Free`: no range, and the reason why (a path, a registry name checked by its registry, a mapping).
 
 :func:`check_settings` reads the entries of a class and its bases and raises :class:`SettingError` (a
 ``ValueError``) on the first value outside its range, in one line that names the field, the value, the range
-and the fix: ``model.init_args.euler_steps 0: expected an integer >= 1 (Euler steps of the action sampler): set
-model.init_args.euler_steps to such a value``.  ``tests/test_settings.py`` walks every field of every config
+and the fix: ``model.init_args.wam.euler_steps 0: expected an integer >= 1 (Euler steps of the action sampler): set
+model.init_args.wam.euler_steps to such a value``.  ``tests/test_settings.py`` walks every field of every config
 class and asserts that each has an entry.  This module imports nothing else of ``vjepa_wam``.
 """
 

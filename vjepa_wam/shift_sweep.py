@@ -245,9 +245,7 @@ def demo_run(encoder: str, seed: int, plan: Scale, run_dir: Path, data_root: Pat
     with claimed(data_root.parent / ".prepare.lock", wait=True):  # one worker at a time writes the shared data
         prepare_data(data_root, data_root.parent / "raw", EPISODES, log, encoder=encoder)
     overrides = [
-        "--model.init_args.encoder",
-        encoder,
-        "--data.init_args.encoder",
+        "--model.init_args.wam.encoder",
         encoder,
         "--seed_everything",
         str(seed),

@@ -104,7 +104,7 @@ def paper_run(out: Path, fragments: list[str], encoder: str) -> dict:
     weights = os.environ.get("VJEPA_WAM_WEIGHTS")
     cfg = ["--config", str(REPO / "configs/libero.yaml")] + [a for f in fragments for a in ("--config", f)]
     if weights:
-        cfg += ["--model.init_args.encoder_weights", str(Path(weights) / encoder)]
+        cfg += ["--model.init_args.wam.encoder_weights", str(Path(weights) / encoder)]
     cfg += ["--trainer.logger.init_args.save_dir", str(out / "runs")]
     log: list[dict] = []
     run(["vjepa-wam", "fit", *cfg], log)
@@ -144,7 +144,7 @@ def sweep_encoders(args: argparse.Namespace) -> list[dict]:
                "frozen_params_M": round(parameter_count(build_encoder(name, device="meta")) / 1e6, 3)}
         run_dir = out / "encoder_sweep" / name
         if args.scale == "demo":
-            overrides = ["--model.init_args.encoder", name]
+            overrides = ["--model.init_args.wam.encoder", name]
             row.update(demo_run(run_dir, REPO / args.data, overrides, args.max_steps, args.eval_episodes, name))
         else:
             row.update(paper_run(run_dir, [str(REPO / f"configs/encoders/{name}.yaml")], name))

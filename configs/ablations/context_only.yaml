@@ -1,5 +1,6 @@
 # Paper Table 7, context-only control: no future queries (hence no future loss).
 model:
   init_args:
-    predictor: {future_queries: false}
+    wam:
+      predictor: {future_queries: false}
     lambda_future: 0.0

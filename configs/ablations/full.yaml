@@ -1,5 +1,6 @@
 # Paper Table 7, full model (the default): future queries and future loss weight 1.
 model:
   init_args:
-    predictor: {future_queries: true}
+    wam:
+      predictor: {future_queries: true}
     lambda_future: 1.0

@@ -21,15 +21,16 @@ trainer:
 model:
   class_path: vjepa_wam.modules.WorldActionTraining
   init_args:
-    encoder: vjepa2_1_tiny
-    text_encoder: tiny_text
-    views: [agentview, wrist]
-    state_dim: 8
-    action_dim: 7
-    chunk: 16
-    predictor: {depth: 2, dim: 64, heads: 4, head_dim: 16, mlp_ratio: 2.0, cond_heads: 4}
-    expert: {depth: 2, dim: 32, heads: 4, head_dim: 16, cond_heads: 2, mlp_hidden: 64, time_embed_dim: 32}
-    euler_steps: 4
+    wam:
+      encoder: vjepa2_1_tiny
+      text_encoder: tiny_text
+      views: [agentview, wrist]
+      state_dim: 8
+      action_dim: 7
+      chunk: 16
+      predictor: {depth: 2, dim: 64, heads: 4, head_dim: 16, mlp_ratio: 2.0, cond_heads: 4}
+      expert: {depth: 2, dim: 32, heads: 4, head_dim: 16, cond_heads: 2, mlp_hidden: 64, time_embed_dim: 32}
+      euler_steps: 4
     optimizer:
       class_path: torch.optim.AdamW
       init_args: {lr: 1.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}

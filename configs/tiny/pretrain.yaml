@@ -21,11 +21,12 @@ trainer:
 model:
   class_path: vjepa_wam.modules.PredictorPretraining
   init_args:
-    encoder: vjepa2_1_tiny
-    text_encoder: tiny_text
-    views: [agentview, wrist]
-    state_dim: 8
-    predictor: {depth: 2, dim: 64, heads: 4, head_dim: 16, mlp_ratio: 2.0, cond_heads: 4}
+    wam:
+      encoder: vjepa2_1_tiny
+      text_encoder: tiny_text
+      views: [agentview, wrist]
+      state_dim: 8
+      predictor: {depth: 2, dim: 64, heads: 4, head_dim: 16, mlp_ratio: 2.0, cond_heads: 4}
     latent_map_every_n_steps: 2
 data:
   class_path: data_prep.tiny.TinySyntheticDataModule

@@ -28,7 +28,7 @@ def reference(model, x, cached: bool = True, encoder=None, inputs=None) -> torch
 
 
 def fast(model, x, encoder=None, inputs=None, **options) -> torch.Tensor:
-    core = FastPolicyCore(model, encoder, InferenceOptions(**options))
+    core = FastPolicyCore(model, encoder, InferenceOptions(**options), euler_steps=10)
     core.set_prompt(x["text"], x["mask"])
     return core(x["context"] if inputs is None else inputs, x["state"], x["noise"])
 
@@ -57,7 +57,7 @@ def test_uncached_interface_matches_naive_sampler(wam, inputs):
 
 @pytest.mark.parametrize("skip", [False, True])
 def test_interface_and_future_head(wam, inputs, skip):
-    core = FastPolicyCore(wam, None, InferenceOptions(skip_future_head=skip))
+    core = FastPolicyCore(wam, None, InferenceOptions(skip_future_head=skip), euler_steps=10)
     core.set_prompt(inputs["text"], inputs["mask"])
     ref = wam.predictor(inputs["context"], inputs["text"], inputs["mask"], inputs["state"])
     ctx = core.context(inputs["context"], inputs["state"])
@@ -74,10 +74,10 @@ def test_interface_and_future_head(wam, inputs, skip):
 def test_public_velocity_integrates_to_the_decision_and_is_differentiable(wam, inputs):
     """``context`` + ``velocity`` are the decision's own pieces: Euler over them is the decision, and a guided
     sampler can differentiate the velocity in the action argument over the cached (gradient-free) context."""
-    core = FastPolicyCore(wam, None, InferenceOptions())
+    core = FastPolicyCore(wam, None, InferenceOptions(), euler_steps=10)
     core.set_prompt(inputs["text"], inputs["mask"])
     ctx = core.context(inputs["context"], inputs["state"])
-    manual = euler_sample(lambda x, i: core.velocity(x, i, ctx), inputs["noise"], core.options.steps)
+    manual = euler_sample(lambda x, i: core.velocity(x, i, ctx), inputs["noise"], core.euler_steps)
     torch.testing.assert_close(manual, core(inputs["context"], inputs["state"], inputs["noise"]), atol=0, rtol=0)
     x = inputs["noise"].clone().requires_grad_(True)
     v = core.velocity(x, 3, ctx)
@@ -85,7 +85,7 @@ def test_public_velocity_integrates_to_the_decision_and_is_differentiable(wam, i
     assert grad.shape == x.shape and grad.abs().sum() > 0
     assert not any(p.grad is not None for p in core.parameters())
     torch.testing.assert_close(core.velocity(inputs["noise"], 3, ctx), v.detach(), atol=1e-6, rtol=1e-6)
-    tau = flow_time(3, core.options.steps, 2)  # the same velocity at any flow time, from the core and the model
+    tau = flow_time(3, core.euler_steps, 2)  # the same velocity at any flow time, from the core and the model
     model_velocity = wam.velocity_fn(inputs["context"], inputs["text"], inputs["mask"], inputs["state"])
     torch.testing.assert_close(core.velocity_fn(ctx)(inputs["noise"], tau), v.detach(), atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(model_velocity(inputs["noise"], tau), v.detach(), atol=1e-5, rtol=1e-5)
@@ -96,7 +96,7 @@ def test_public_velocity_integrates_to_the_decision_and_is_differentiable(wam, i
 
 def test_a_batch_of_cached_prompts_equals_each_prompt_alone(wam, inputs):
     """Per-prompt caches stacked into one batch (a server's mixed clients) give each row's own decision."""
-    core = FastPolicyCore(wam, None, InferenceOptions())
+    core = FastPolicyCore(wam, None, InferenceOptions(), euler_steps=10)
     rows = []
     for b in range(2):
         n = int(inputs["mask"][b].sum())
@@ -119,7 +119,7 @@ def test_sdpa_modes(wam, inputs, sdpa):
 
 def test_bf16_weights_close_to_fp32_reference(wam, inputs):
     expected = reference(wam, inputs)
-    core = FastPolicyCore(wam, None, InferenceOptions(dtype="bfloat16"))
+    core = FastPolicyCore(wam, None, InferenceOptions(dtype="bfloat16"), euler_steps=10)
     core.set_prompt(inputs["text"], inputs["mask"])
     got = core(inputs["context"], inputs["state"], inputs["noise"])
     assert next(core.model.parameters()).dtype == torch.bfloat16
@@ -130,7 +130,7 @@ def test_bf16_weights_close_to_fp32_reference(wam, inputs):
 
 def test_prompt_cache_follows_a_new_prompt(wam, inputs_factory):
     first, second = inputs_factory(wam, seed=3, padded=False), inputs_factory(wam, seed=4, padded=True)
-    core = FastPolicyCore(wam, None, InferenceOptions())
+    core = FastPolicyCore(wam, None, InferenceOptions(), euler_steps=10)
     core.set_prompt(first["text"], first["mask"])  # all valid: the mask is dropped
     assert core._prompt.mask_BL is None and core._prompt.kv.predictor.mask_BL is None
     torch.testing.assert_close(core(first["context"], first["state"], first["noise"]), reference(wam, first))
@@ -156,7 +156,7 @@ def test_with_tiny_encoder_matches_reference(wam_factory, inputs_factory):
 @pytest.mark.integration
 def test_compiled_core_matches_reference(wam, inputs):
     expected = reference(wam, inputs)
-    core = FastPolicyCore(wam, None, InferenceOptions(compile=True))
+    core = FastPolicyCore(wam, None, InferenceOptions(compile=True), euler_steps=10)
     core.set_prompt(inputs["text"], inputs["mask"])
     for _ in range(2):  # the second call runs the compiled graphs
         got = core(inputs["context"], inputs["state"], inputs["noise"])
@@ -168,7 +168,7 @@ def test_user_errors(wam, inputs):
         InferenceOptions(dtype="float16")
     with pytest.raises(ValueError, match="sdpa"):
         InferenceOptions(sdpa="flash3")
-    core = FastPolicyCore(wam, None, InferenceOptions())
+    core = FastPolicyCore(wam, None, InferenceOptions(), euler_steps=10)
     with pytest.raises(ValueError, match="set_prompt"):
         core(inputs["context"], inputs["state"], inputs["noise"])
     core.set_prompt(inputs["text"][:1], inputs["mask"][:1])
@@ -176,7 +176,7 @@ def test_user_errors(wam, inputs):
         core(inputs["context"], inputs["state"], inputs["noise"])
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="CUDA"):
-            FastPolicyCore(wam, None, InferenceOptions(cuda_graphs=True))
+            FastPolicyCore(wam, None, InferenceOptions(cuda_graphs=True), euler_steps=10)
 
 
 def test_host_to_device_probe():
@@ -199,7 +199,7 @@ def test_bf16_model_keeps_fp32_rope_coordinates(wam_factory):
     exact = grid_coords(range(g.context_tubelets + g.future_tubelets), g.views, g.grid, 16)
     torch.testing.assert_close(model.predictor.coords_N3, exact, atol=0, rtol=0)
     torch.testing.assert_close(model.predictor.rope_cos, reference_cos, atol=0, rtol=0)
-    core = FastPolicyCore(model, None, InferenceOptions(dtype="bfloat16"))
+    core = FastPolicyCore(model, None, InferenceOptions(dtype="bfloat16"), euler_steps=10)
     assert core.model is model and core.model.predictor.rope_cos.dtype == torch.float32
 
 

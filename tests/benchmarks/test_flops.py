@@ -69,12 +69,11 @@ def test_optimized_core_saves_the_skipped_work(wam, inputs_factory):
     """With the rewrites off the core does the reference work; with them on, strictly less."""
     x = inputs_factory(wam, b=1, padded=False)
     ref, _ = count_flops(reference_decision, wam, None, x["context"], x["text"], x["mask"], x["state"], x["noise"])
-    core = FastPolicyCore(wam, None, InferenceOptions())
+    core = FastPolicyCore(wam, None, InferenceOptions(), euler_steps=10)
     core.set_prompt(x["text"], None)
     fast, _ = count_flops(core, x["context"], x["state"], x["noise"])
     keep_all = FastPolicyCore(
-        wam, None, InferenceOptions(skip_future_head=False, cache_prompt=False, precompute_time=False)
-    )
+        wam, None, InferenceOptions(skip_future_head=False, cache_prompt=False, precompute_time=False), euler_steps=10)
     keep_all.set_prompt(x["text"], None)
     assert count_flops(keep_all, x["context"], x["state"], x["noise"])[0] == ref
     assert 0 < fast < ref

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from data_prep.synthetic import prepare_tiny_libero
+from vjepa_wam.models.config import WAMConfig
 
 STRIDE, CHUNK, T = 4, 8, 24
 
@@ -21,11 +22,9 @@ def tiny_root(tmp_path_factory):
 def dm_kwargs(tiny_root):
     return {
         "root": str(tiny_root),
-        "encoder": "vjepa2_1_tiny",
-        "text_encoder": "tiny_text",
+        "wam": WAMConfig(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=CHUNK),
         "batch_size": 4,
         "num_workers": 0,
-        "chunk": CHUNK,
         "decision_stride": STRIDE,
         "shuffle_buffer": 0,
         "seed": 3,

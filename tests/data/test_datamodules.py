@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import replace
 
 import pytest
 import torch
@@ -140,16 +141,17 @@ def test_facts_and_env_root(tiny_root, dm_kwargs, monkeypatch):
     with pytest.raises(ValueError, match="NOT_SET_VAR"):
         JointDataModule(**(dm_kwargs | {"root": "${NOT_SET_VAR}/x"}))
     with pytest.raises(ValueError, match="views \\['front'\\] not stored"):
-        _ = JointDataModule(**(dm_kwargs | {"views": ["front"]})).views
+        _ = JointDataModule(**(dm_kwargs | {"wam": replace(dm_kwargs["wam"], views=["front"])})).views
 
 
 def test_encoder_and_geometry_mismatch_name_both(dm_kwargs):
-    with pytest.raises(ValueError, match="init_args.encoder 'vjepa2_tiny'.*caches found were built by.*vjepa2_1_tiny"):
-        JointDataModule(**(dm_kwargs | {"encoder": "vjepa2_tiny"})).train_dataloader()
-    with pytest.raises(FileNotFoundError, match="model.init_args.encoder_weights: weights 'ckpt.pt': no such file"):
-        JointDataModule(**(dm_kwargs | {"encoder_weights": "ckpt.pt"})).train_dataloader()
-    with pytest.raises(ValueError, match="model.init_args.chunk 16 is longer than the cached chunk 8"):
-        JointDataModule(**(dm_kwargs | {"chunk": 16})).train_dataloader()
+    wam = dm_kwargs["wam"]
+    with pytest.raises(ValueError, match="wam.encoder 'vjepa2_tiny'.*caches found were built by.*vjepa2_1_tiny"):
+        JointDataModule(**(dm_kwargs | {"wam": replace(wam, encoder="vjepa2_tiny")})).train_dataloader()
+    with pytest.raises(FileNotFoundError, match="model.init_args.wam.encoder_weights: weights 'ckpt.pt': no such file"):
+        JointDataModule(**(dm_kwargs | {"wam": replace(wam, encoder_weights="ckpt.pt")})).train_dataloader()
+    with pytest.raises(ValueError, match="model.init_args.wam.chunk 16 is longer than the cached chunk 8"):
+        JointDataModule(**(dm_kwargs | {"wam": replace(wam, chunk=16)})).train_dataloader()
     with pytest.raises(ValueError, match="data.init_args.decision_stride 2 is not a multiple of the cached 4"):
         JointDataModule(**(dm_kwargs | {"decision_stride": 2})).train_dataloader()
 

@@ -109,8 +109,8 @@ def test_ablation_switches(tiny_root, ablation, future_queries, lam):
     assert module.predictor_cfg.future_queries is future_queries and module.hparams.lambda_future == lam
     from data_prep.tiny import TinySyntheticDataModule
 
-    dm = TinySyntheticDataModule(root=str(tiny_root), latents="cached", encoder="vjepa2_1_tiny",
-                                 text_encoder="tiny_text", chunk=16, decision_stride=4, batch_size=2, num_workers=0)
+    dm = TinySyntheticDataModule(root=str(tiny_root), latents="cached", wam=module.wam, decision_stride=4,
+                                 batch_size=2, num_workers=0)
     batch = next(iter(dm.dataloader("train")))
     losses = module.model.loss(module.latents(batch), module.hparams.lambda_future)
     assert (module.model.predictor.coords_N3.shape[0] > module.geometry.context_tokens) is future_queries

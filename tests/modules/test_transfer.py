@@ -18,17 +18,17 @@ REAL_VIEWS = ["head", "left_wrist", "right_wrist", "third_person"]
 STATE_TENSORS = "condition.state."  # the state projection of the condition sequence (LayerNorm + Linear)
 
 
-def _as_kwargs(cfg: dict) -> dict:
-    from vjepa_wam.models.predictor import PredictorConfig
+def _wam(**fields):
+    from vjepa_wam.models.config import WAMConfig
 
-    return {**cfg, "predictor": PredictorConfig(**cfg["predictor"])}
+    return WAMConfig(**TINY, **fields)
 
 
 @pytest.fixture(scope="module")
 def droid_ckpt(tmp_path_factory) -> tuple[Path, dict]:
     """A predictor-pretraining checkpoint of the DROID layout, written as Lightning does (state dict + identity)."""
     torch.manual_seed(0)
-    module = PredictorPretraining(**_as_kwargs(TINY), views=DROID_VIEWS, state_dim=8)
+    module = PredictorPretraining(wam=_wam(views=DROID_VIEWS, state_dim=8))
     path = tmp_path_factory.mktemp("droid") / "pretrain.ckpt"
     torch.save({"state_dict": module.state_dict(), "vjepa_wam": module.identity()}, path)
     return path, {k.removeprefix("predictor."): v for k, v in module.state_dict().items()}
@@ -38,8 +38,8 @@ def _downstream(state_dim: int, views: list[str], **extra) -> WorldActionTrainin
     from vjepa_wam.models.action_expert import ActionExpertConfig
 
     torch.manual_seed(1)
-    return WorldActionTraining(**_as_kwargs(TINY), views=views, state_dim=state_dim, action_dim=state_dim, chunk=16,
-                               expert=ActionExpertConfig(**EXPERT), **extra)
+    return WorldActionTraining(wam=_wam(views=views, state_dim=state_dim, action_dim=state_dim, chunk=16,
+                                        expert=ActionExpertConfig(**EXPERT)), **extra)
 
 
 def test_gr1_layout_reinitializes_the_state_projection_and_the_view(droid_ckpt):
@@ -116,22 +116,22 @@ def test_droid_pretraining_initializes_gr1_and_real_robot_runs(run_fit, tmp_path
                           image_keys=tuple(f"observation.images.{k}" for k in
                                            ("exterior_1_left", "exterior_2_left", "wrist_left")))
     pre = run_fit("configs/tiny/pretrain.yaml", droid, tmp_path / "runs", "--data",
-                  "vjepa_wam.data.datamodules.PretrainDataModule", "--model.init_args.views", str(DROID_VIEWS))
+                  "vjepa_wam.data.datamodules.PretrainDataModule", "--model.init_args.wam.views", str(DROID_VIEWS))
     ckpt = pre.trainer.checkpoint_callback.last_model_path
     pretrained = torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
     joint = ["--data", "vjepa_wam.data.datamodules.JointDataModule", "--data.init_args.latents", "online",
              "--ckpt_path", ckpt, "--trainer.max_steps", "2", "--model.init_args.optimizer.init_args.lr", "0.0"]
     gr1 = _lerobot_root(tmp_path, "gr1", n_episodes=2, T=30, image_keys=("observation.images.ego_view",),
                         state_dim=44, action_dim=44, modality=GR1_MODALITY, preset="gr1")
-    run = run_fit("configs/tiny/joint.yaml", gr1, tmp_path / "runs", *joint, "--model.init_args.views", "[ego_view]",
-                  "--model.init_args.state_dim", "29", "--model.init_args.action_dim", "29",
-                  "--model.init_args.future_tubelets", "2", "--data.init_args.clip_offsets", "[-4, 0, 4, 8, 12, 16]",
+    run = run_fit("configs/tiny/joint.yaml", gr1, tmp_path / "runs", *joint, "--model.init_args.wam.views", "[ego_view]",  # noqa: E501
+                  "--model.init_args.wam.state_dim", "29", "--model.init_args.wam.action_dim", "29",
+                  "--model.init_args.wam.future_tubelets", "2", "--data.init_args.clip_offsets", "[-4, 0, 4, 8, 12, 16]",  # noqa: E501
                   "--data.init_args.normalization", "minmax")
     real = _lerobot_root(tmp_path, "real", n_episodes=2, T=40, state_dim=16, action_dim=16,
                          image_keys=tuple(f"observation.images.{k}" for k in REAL_VIEWS))
-    run_real = run_fit("configs/tiny/joint.yaml", real, tmp_path / "runs", *joint, "--model.init_args.views",
-                       str(REAL_VIEWS), "--model.init_args.state_dim", "16", "--model.init_args.action_dim", "16",
-                       "--model.init_args.chunk", "32", "--model.init_args.view_map",
+    run_real = run_fit("configs/tiny/joint.yaml", real, tmp_path / "runs", *joint, "--model.init_args.wam.views",
+                       str(REAL_VIEWS), "--model.init_args.wam.state_dim", "16", "--model.init_args.wam.action_dim", "16",  # noqa: E501
+                       "--model.init_args.wam.chunk", "32", "--model.init_args.view_map",
                        "{head: exterior_1_left, left_wrist: wrist_left}")
     for result, fresh_views in ((run, ["ego_view"]), (run_real, ["right_wrist", "third_person"])):
         assert result.trainer.global_step == 2

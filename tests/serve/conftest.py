@@ -35,7 +35,7 @@ def write_checkpoint(path: Path, configs: list[Path], overrides: str = "", seed:
     torch.manual_seed(seed)
     module = build_module_from_config([str(c) for c in configs] + [str(e) for e in extra], device="cpu")
     randomize_zero_inits(module.model, std=0.2)
-    action_dim, state_dim = module.model.expert.action_dim, module.hparams.state_dim
+    action_dim, state_dim = module.model.expert.action_dim, module.wam.state_dim
     stats = {"actions": {"q01": [-1.0] * action_dim, "q99": [1.0] * action_dim},
              "state": {"q01": [-2.0] * state_dim, "q99": [2.0] * state_dim}}
     module.normalizer_state = Normalizer(stats).state_dict()
@@ -58,8 +58,8 @@ def tiny_layout_checkpoint(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def demo_layout_checkpoint(tmp_path_factory) -> Path:
     """configs/demo.yaml's views and dims (one 64 px agentview) on the tiny sizes, for the demo task."""
-    overrides = ("model:\n  init_args:\n    encoder: vjepa2_1_tiny_p16\n    text_encoder: tiny_text\n"
-                 "    views: [agentview]\n    euler_steps: 4\n")
+    overrides = ("model:\n  init_args:\n    wam:\n      encoder: vjepa2_1_tiny_p16\n      text_encoder: tiny_text\n"
+                 "      views: [agentview]\n      euler_steps: 4\n")
     return write_checkpoint(tmp_path_factory.mktemp("ckpt") / "demo.ckpt", [REPO / "configs/tiny/joint.yaml"],
                             overrides)
 

@@ -30,8 +30,9 @@ def test_export_is_a_hub_folder_that_loads_strictly(tiny_layout_checkpoint, tmp_
     header = json.loads(raw[8 : 8 + struct.unpack("<Q", raw[:8])[0]])
     assert header["__metadata__"] == {"format": "pt"} and "expert.pos_embed" in header
     config = json.loads((out / "config.json").read_text())
-    assert config["format"] == "vjepa_wam.policy/1" and config["views"] == ["agentview", "wrist"]
-    assert (config["encoder"], config["chunk"], config["state_dim"]) == ("vjepa2_1_tiny", 16, 8)
+    model = config["model"]  # the model's settings, whole (WAMConfig)
+    assert config["format"] == "vjepa_wam.policy/2" and model["views"] == ["agentview", "wrist"]
+    assert (model["encoder"], model["chunk"], model["state_dim"]) == ("vjepa2_1_tiny", 16, 8)
     assert len(config["normalizer"]["actions_low"]) == 7 and config["training"]["global_step"] == 7
     card = (out / "README.md").read_text()
     assert card.startswith("---\nlibrary_name: vjepa_wam\n") and "**0.875** over 24" in card
@@ -48,10 +49,20 @@ def test_strict_loading_refuses_what_does_not_fit(tiny_layout_checkpoint, tmp_pa
     write_manifest(out)  # signed again: the checks behind the manifest's
     with pytest.raises(ValueError, match=r"unknown fields \['extra_field'\]"):
         read_export(out)
-    (out / "config.json").write_text(json.dumps({**config, "chunk": 8}))
+    (out / "config.json").write_text(json.dumps({**config, "model": {**config["model"], "chunk_size": 8}}))
+    write_manifest(out)
+    with pytest.raises(ValueError, match=r"model: unknown fields \['chunk_size'\], missing fields \[\]"):
+        read_export(out)
+    (out / "config.json").write_text(json.dumps({**config, "model": {**config["model"], "chunk": 8}}))
     write_manifest(out)
     with pytest.raises(RuntimeError, match="size mismatch"):
         WAMPolicy.from_pretrained(out)
+    flat = {k: v for k, v in config.items() if k != "model"} | config["model"] | {"format": "vjepa_wam.policy/1"}
+    (out / "config.json").write_text(json.dumps(flat))  # an export of the earlier format: the model's fields flat
+    write_manifest(out)
+    with pytest.raises(ValueError, match=r"format 'vjepa_wam.policy/1' is an older export .*: re-export the "
+                                         r"checkpoint with `vjepa-wam export"):
+        read_export(out)
     with pytest.raises(FileNotFoundError, match="vjepa-wam export"):
         read_export(tmp_path)
 
@@ -91,13 +102,13 @@ def test_an_export_travels_alone_and_any_changed_file_is_refused_by_name(tmp_pat
     run.mkdir()
     weights = write_encoder_weights(run / "encoder.pt", "vjepa2_1_tiny", seed=3)
     ckpt = write_checkpoint(run / "last.ckpt", [REPO / "configs/tiny/joint.yaml"],
-                            f"model:\n  init_args:\n    encoder_weights: {weights}\n")
+                            f"model:\n  init_args:\n    wam: {{encoder_weights: {weights}}}\n")
     batch = requests(2)
     before = np.stack(WAMPolicy.from_checkpoint(ckpt).act(batch))
     out = export(ckpt, run / "exported")
     config = json.loads((out / "config.json").read_text())
-    assert config["encoder_weights"] == "encoder/encoder.pt" and config["encoder_weights_sha256"] is not None
-    assert "/" not in json.dumps({k: v for k, v in config.items() if k.endswith(("weights", "path"))}).replace(
+    assert config["model"]["encoder_weights"] == "encoder/encoder.pt" and config["encoder_weights_sha256"] is not None
+    assert "/" not in json.dumps({k: v for k, v in config["model"].items() if k.endswith(("weights", "path"))}).replace(
         "encoder/encoder.pt", "")  # relative paths only
     assert {p.name: p.stat().st_mode & 0o777 for p in out.rglob("*") if p.is_file()}["model.safetensors"] == 0o644
     copy = tmp_path / "robot" / "policy"

@@ -27,7 +27,7 @@ def reference_actions(module, policy: WAMPolicy, batch: list[PolicyRequest]) -> 
     tokens, mask = policy.text_encoder.encode([r.instruction for r in batch])
     state = policy.normalizer.normalize_state(torch.from_numpy(np.stack([r.state for r in batch]))).float()
     noise = torch.stack([policy.noise.draw([r.episode_id])[0] for r in batch])
-    actions = module.model.predict_actions(context, tokens.float(), mask, state, steps=module.hparams.euler_steps,
+    actions = module.model.predict_actions(context, tokens.float(), mask, state, steps=module.wam.euler_steps,
                                            noise_BKA=noise)
     return policy.normalizer.denormalize_actions(actions).numpy()
 

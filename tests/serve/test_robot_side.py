@@ -44,7 +44,7 @@ def test_a_copied_export_serves_the_light_client_with_the_run_deleted(tmp_path, 
     run.mkdir()
     weights = write_encoder_weights(run / "encoder.pt", "vjepa2_1_tiny", seed=1)
     ckpt = write_checkpoint(run / "last.ckpt", [REPO / "configs/tiny/joint.yaml"],
-                            f"model:\n  init_args:\n    encoder_weights: {weights}\n")
+                            f"model:\n  init_args:\n    wam: {{encoder_weights: {weights}}}\n")
     export(ckpt, run / "exported")
     robot = tmp_path / "robot" / "policy"
     shutil.copytree(run / "exported", robot)

@@ -61,9 +61,9 @@ def test_openpi_client_gets_actions_errors_and_batches(tiny_checkpoint, openpi_p
 
 def test_bad_arguments_are_one_clear_error(tiny_checkpoint, tmp_path):
     overlay = tmp_path / "other.yaml"
-    overlay.write_text("model:\n  init_args:\n    chunk: 32\n")
+    overlay.write_text("model:\n  init_args:\n    wam: {chunk: 32}\n")
     run = subprocess.run([sys.executable, "-m", "vjepa_wam", "serve", "--config", str(REPO / "configs/tiny/joint.yaml"),
                           "--config", str(overlay), "--ckpt_path", str(tiny_checkpoint), "--port", "0"],
                          capture_output=True, text=True, timeout=300)
     assert run.returncode != 0
-    assert "does not describe this checkpoint: model.init_args.chunk: config 32, checkpoint 16" in run.stderr
+    assert "does not describe this checkpoint: model.init_args.wam.chunk: config 32, checkpoint 16" in run.stderr

@@ -71,11 +71,13 @@ class TrainingTelemetry(L.Callback):
 
 
 def _flat_hparams(hparams) -> dict:
+    """Scalars by dotted name (dataclasses such as ``wam`` and its ``predictor`` flattened field by field)."""
+    import dataclasses
+
     out: dict = {}
     for k, v in dict(hparams).items():
-        if hasattr(v, "__dataclass_fields__"):
-            for f in v.__dataclass_fields__:
-                out[f"{k}.{f}"] = getattr(v, f)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            out |= _flat_hparams({f"{k}.{f.name}": getattr(v, f.name) for f in dataclasses.fields(v)})
         elif isinstance(v, (int, float, str, bool)) or v is None:
             out[k] = "none" if v is None else v
         else:

@@ -16,9 +16,10 @@ SAMPLE_ID, INSTRUCTION, TEXT_TOKENS / TEXT_MASK, STATE, ACTIONS / ACTION_MASK fo
 finite epoch in which every sample of the split is seen exactly once across ranks and workers (training: the
 shards in a new seeded order each epoch).
 
-The model section owns the encoder identity, the text encoder, the views and the chunk: under ``vjepa-wam`` the
-arguments marked "follows the model" are linked from ``model.init_args`` (``vjepa_wam/cli.py``), and the stage
-module compares them again at setup.  ``setup`` checks the dataset itself before any step: the manifest first
+The model's settings (:class:`~vjepa_wam.models.config.WAMConfig`: the encoder identity, the text encoder, the views
+and the chunk among them) are one object, ``wam``: under ``vjepa-wam`` it is linked from ``model.init_args.wam``
+(``vjepa_wam/cli.py``), so the data section never declares them itself, and the stage module checks at setup that it
+holds the same object.  ``setup`` checks the dataset itself before any step: the manifest first
 (saying what to run when it is missing), then the views, stats and prompt embeddings, and derives the gradient
 accumulation of ``global_batch_size``.
 
@@ -27,7 +28,6 @@ Shape letters as in ``vjepa_wam/constants.py``.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -46,6 +46,7 @@ from vjepa_wam.data.normalization import Normalizer
 from vjepa_wam.data.samples import CLIP_OFFSETS_LIBERO, SampleSpec
 from vjepa_wam.data.shards import load_manifest
 from vjepa_wam.data.streams import EpochLoader, KeepAll, SampleStream, SplitFilter, StreamConfig, shard_list
+from vjepa_wam.models.config import WAMConfig, as_wam_config
 from vjepa_wam.settings import COUNT, FLAG, POSITIVE_INT, SEED, Free, OneOf, Range, check_settings
 
 LATENT_MODES = ("cached", "online")
@@ -66,17 +67,13 @@ class WAMDataModule(L.LightningDataModule):
     Args:
         root: dataset root; may contain environment variables (``${VJEPA_WAM_DATA}/libero``).
         latents: ``cached`` (latent shards) or ``online`` (video; the module runs the frozen encoder).
-        encoder: frozen visual encoder registry name (cached mode: selects and checks the latent cache); follows
-            the model.
-        encoder_weights: the encoder weights the model uses (the cache identity is compared by their content
-            hash); follows the model.
-        image_size: encoder input resolution override (None: the entry's default); follows the model.
+        wam: the model's settings, linked from ``model.init_args.wam``; this reads its encoder identity (cached
+            mode: selects and checks the latent cache, whose identity is compared by the weights' content hash), text
+            encoder (selects ``<root>/text/<name>``), views (model order, each must be stored) and chunk (ignored
+            without actions).  None: the :class:`WAMConfig` defaults.
         precision: latent cache precision (``bf16``, ``fp16`` or ``fp8``).
-        text_encoder: text encoder registry name (selects ``<root>/text/<name>``); follows the model.
         clip_offsets: frame offsets of a clip relative to the decision step.
         context_frames: observed leading clip frames (2 = one context tubelet).
-        chunk: action-chunk length (ignored without actions); follows the model.
-        views: camera views in model order (None: every stored view, in stored order); follows the model.
         batch_size: samples per batch and device.
         global_batch_size: samples per optimizer step over all devices (paper: LIBERO 128, GR1 256, real 64,
             DROID 192); the trainer accumulates ``global_batch_size / (world size x batch_size)`` batches, and a
@@ -101,15 +98,10 @@ class WAMDataModule(L.LightningDataModule):
     SETTINGS = {
         "root": Free("a directory: its manifest.json is checked at setup, naming the converter to run"),
         "latents": OneOf(LATENT_MODES),
-        "encoder": Free("follows model.init_args.encoder (a registry name)"),
-        "encoder_weights": Free("follows model.init_args.encoder_weights (a path)"),
-        "image_size": Range(lo=1, integer=True, optional=True, why="follows model.init_args.image_size"),
+        "wam": Free("follows model.init_args.wam, whose own ranges are checked by the model"),
         "precision": OneOf(tuple(lc.PRECISIONS)),
-        "text_encoder": Free("follows model.init_args.text_encoder (a registry name)"),
         "clip_offsets": Free("frame offsets: checked as a whole (even count, increasing, holding 0)"),
         "context_frames": POSITIVE_INT,
-        "chunk": POSITIVE_INT,
-        "views": Free("follows model.init_args.views (camera names)"),
         "batch_size": POSITIVE_INT,
         "global_batch_size": Range(lo=1, integer=True, optional=True, why="null: no accumulation"),
         "num_workers": COUNT,
@@ -130,15 +122,10 @@ class WAMDataModule(L.LightningDataModule):
         self,
         root: str,
         latents: str = "cached",
-        encoder: str = "vjepa2_1_vitl16",
-        encoder_weights: str | None = None,
-        image_size: int | None = None,
+        wam: WAMConfig | None = None,
         precision: str = "bf16",
-        text_encoder: str = "t5_v1_1_xxl",
         clip_offsets: tuple[int, ...] = CLIP_OFFSETS_LIBERO,
         context_frames: int = 2,
-        chunk: int = 32,
-        views: list[str] | None = None,
         batch_size: int = 16,
         global_batch_size: int | None = None,
         num_workers: int = 4,
@@ -160,23 +147,34 @@ class WAMDataModule(L.LightningDataModule):
             raise ValueError("augment=True needs latents='online': augmented clips cannot be cached")
         self.root = expand_root(root)
         self.val_root = expand_root(val_root) if val_root else None
-        self.latents, self.encoder, self.encoder_weights, self.image_size = (
-            latents,
-            encoder,
-            encoder_weights,
-            image_size,
-        )
-        self.precision, self.text_encoder = precision, text_encoder
+        self.wam = as_wam_config(wam, "data.init_args.wam")
+        self.latents, self.precision = latents, precision
         self.spec = SampleSpec(
-            tuple(clip_offsets), context_frames, chunk if with_actions else 0, decision_stride, action_stride
+            tuple(clip_offsets), context_frames, self.wam.chunk if with_actions else 0, decision_stride, action_stride
         )
-        self._views = list(views) if views else None
         self.batch_size, self.global_batch_size = batch_size, global_batch_size
         self.num_workers, self.shuffle_buffer, self.seed = num_workers, shuffle_buffer, K.run_seed(seed)
         self.batch_plan: dict | None = None
         self.samples_per_epoch, self.val_fraction = samples_per_epoch, val_fraction
         self.normalization, self.augment, self.skip_corrupt_shards = normalization, augment, skip_corrupt_shards
         self.with_actions = with_actions
+
+    # -- the model's facts this reads (one object: ``wam``) ---------------------------------------------
+    @property
+    def encoder(self) -> str:
+        return self.wam.encoder
+
+    @property
+    def encoder_weights(self) -> str | None:
+        return self.wam.encoder_weights
+
+    @property
+    def image_size(self) -> int | None:
+        return self.wam.image_size
+
+    @property
+    def text_encoder(self) -> str:
+        return self.wam.text_encoder
 
     # -- dataset facts (lazy: read on first use, also by LightningCLI links) -------------------------
     @cached_property
@@ -197,11 +195,11 @@ class WAMDataModule(L.LightningDataModule):
     @cached_property
     def views(self) -> list[str]:
         stored = list(self.manifest["views"])
-        views = self._views or stored
+        views = list(self.wam.views)
         missing = [v for v in views if v not in stored]
         if missing:
-            raise ValueError(f"model.init_args.views {views}: views {missing} not stored in {self.root} (stored views: "
-                             f"{stored}): set --model.init_args.views to stored names, in model order")
+            raise ValueError(f"model.init_args.wam.views {views}: views {missing} not stored in {self.root} (stored "
+                             f"views: {stored}): set --model.init_args.wam.views to stored names, in model order")
         return views
 
     @cached_property
@@ -237,15 +235,13 @@ class WAMDataModule(L.LightningDataModule):
 
     # -- latent cache ----------------------------------------------------------------------------
     def expected_encoder_identity(self) -> dict:
-        from vjepa_wam.encoders.registry import encoder_entry, weights_identity
+        from vjepa_wam.encoders.registry import weights_identity
 
-        contract = encoder_entry(self.encoder).contract
-        if self.image_size is not None:
-            contract = dataclasses.replace(contract, resolution=int(self.image_size))
+        contract = self.wam.encoder_contract()
         try:
             digest = weights_identity(self.encoder, self.encoder_weights)
         except FileNotFoundError as err:
-            raise FileNotFoundError(f"model.init_args.encoder_weights: {err}") from err
+            raise FileNotFoundError(f"model.init_args.wam.encoder_weights: {err}") from err
         return {"name": self.encoder, "weights": self.encoder_weights, "weights_sha256": digest, "key": contract.key()}
 
     def latent_directory(self, root: Path | None = None) -> Path:
@@ -256,12 +252,12 @@ class WAMDataModule(L.LightningDataModule):
         if not (directory / "manifest.json").is_file():
             others = sorted(p.parent for p in (root / "latents").glob(f"*-{self.precision}/manifest.json"))
             found = {p.name: lc.load_latent_manifest(p)["encoder"]["name"] for p in others}
-            build = f"`vjepa-wam-prep latents --root {root} --encoder {self.encoder}`"
+            build = f"`vjepa-wam-prep latents --root {root} --config <this run's config>`"
             if found:
                 size = "" if self.image_size is None else f" at image_size {self.image_size}"
                 raise ValueError(
-                    f"model.init_args.encoder {self.encoder!r}{size}: no latent cache at "
-                    f"{directory}; caches found were built by {found}: set --model.init_args.encoder to a cached "
+                    f"model.init_args.wam.encoder {self.encoder!r}{size}: no latent cache at "
+                    f"{directory}; caches found were built by {found}: set --model.init_args.wam.encoder to a cached "
                     f"encoder, or build this one with {build}"
                 )
             raise FileNotFoundError(f"{directory} not found: build the latent cache with {build}")
@@ -273,7 +269,7 @@ class WAMDataModule(L.LightningDataModule):
     def _check_geometry(self, manifest: dict, directory: Path) -> None:
         """One line per sample-geometry field the cache cannot serve, each naming the config field and the fix."""
         cached, spec = manifest["spec"], self.spec
-        rebuild = f"rebuild it with `vjepa-wam-prep latents --root {self.root} --encoder {self.encoder} ..."
+        rebuild = f"rebuild it with `vjepa-wam-prep latents --root {self.root} --config <this run's config> ..."
         problems = []
         if list(cached["clip_offsets"]) != list(spec.clip_offsets) or cached["context_frames"] != spec.context_frames:
             problems.append(
@@ -288,8 +284,8 @@ class WAMDataModule(L.LightningDataModule):
             )
         if spec.chunk > cached["chunk"]:
             problems.append(
-                f"model.init_args.chunk {spec.chunk} is longer than the cached chunk {cached['chunk']}: set "
-                f"--model.init_args.chunk {cached['chunk']}, or {rebuild} --chunk {spec.chunk}`"
+                f"model.init_args.wam.chunk {spec.chunk} is longer than the cached chunk {cached['chunk']}: set "
+                f"--model.init_args.wam.chunk {cached['chunk']}, or {rebuild}`"
             )
         if spec.chunk and spec.action_stride != cached["action_stride"]:
             problems.append(
@@ -298,9 +294,8 @@ class WAMDataModule(L.LightningDataModule):
             )
         if manifest["views"] != self.views:
             problems.append(
-                f"model.init_args.views {self.views}: the cache holds the views in the order {manifest['views']}; "
-                f"set --model.init_args.views {json.dumps(manifest['views'])}, or {rebuild} --views "
-                f"{' '.join(self.views)}`"
+                f"model.init_args.wam.views {self.views}: the cache holds the views in the order "
+                f"{manifest['views']}; set --model.init_args.wam.views {json.dumps(manifest['views'])}, or {rebuild}`"
             )
         if problems:
             raise ValueError("\n".join(f"latent cache {directory}: {p}" for p in problems))  # one line each

@@ -137,8 +137,8 @@ def check_encoder_identity(manifest: dict, directory: str | Path, expected: dict
         raise ValueError(
             f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in shown}) }, but the model uses "
             f"{ ({k: expected.get(k) for k in shown}) }: rebuild it with `vjepa-wam-prep latents --encoder "
-            f"{expected.get('name')} --weights ...`, or set model.init_args.encoder / encoder_weights to the cached "
-            "ones"
+            f"{expected.get('name')} --weights ...`, or set model.init_args.wam.encoder / encoder_weights to the "
+            "cached ones"
         )
 
 

@@ -65,7 +65,6 @@ class InferenceOptions:
         compile: ``torch.compile`` the repeated blocks of the model and the encoder.
         cuda_graphs: capture the decision in a CUDA graph (needs a CUDA device).
         graph_encoder: with ``cuda_graphs``, capture the encoder pass too (False: encoder runs eagerly).
-        steps: Euler steps (10 in the paper, dt = 1 / steps).
     """
 
     dtype: str = "float32"
@@ -77,15 +76,12 @@ class InferenceOptions:
     compile: bool = False
     cuda_graphs: bool = False
     graph_encoder: bool = True
-    steps: int = 10
 
     def __post_init__(self) -> None:
         if self.dtype not in DTYPES:
             raise ValueError(f"InferenceOptions.dtype={self.dtype!r}; expected one of {sorted(DTYPES)}")
         if self.sdpa not in SDPA_MODES:
             raise ValueError(f"InferenceOptions.sdpa={self.sdpa!r}; expected one of {SDPA_MODES}")
-        if self.steps < 1:
-            raise ValueError(f"InferenceOptions.steps={self.steps}; expected >= 1")
 
     @property
     def torch_dtype(self) -> torch.dtype:
@@ -212,13 +208,18 @@ class FastPolicyCore(nn.Module):
         encoder: the frozen encoder whose context pass is part of the core (None: latents are given); cast like
             the model; with ``options.compile`` its repeated blocks are compiled in place.
         options: the optimization switches.
+        euler_steps: Euler steps of the sampler (the model config's ``euler_steps``, dt = 1 / euler_steps).
     """
 
     def __init__(
-        self, model: WorldActionModel, encoder: FrozenEncoder | None = None, options: InferenceOptions | None = None
+        self, model: WorldActionModel, encoder: FrozenEncoder | None = None, options: InferenceOptions | None = None,
+        *, euler_steps: int,
     ) -> None:
         super().__init__()
         opts = options or InferenceOptions()
+        if not (isinstance(euler_steps, int) and euler_steps >= 1):
+            raise ValueError(f"FastPolicyCore euler_steps={euler_steps!r}; expected an integer >= 1")
+        self.euler_steps = euler_steps
         if opts.cuda_graphs and not torch.cuda.is_available():
             raise ValueError("InferenceOptions.cuda_graphs=True needs a CUDA device; none is available")
         self.options, dtype = opts, opts.torch_dtype
@@ -286,14 +287,14 @@ class FastPolicyCore(nn.Module):
 
     # -- the two public pieces of a decision -------------------------------------------------------------
     def _tau_schedule(self) -> torch.Tensor:
-        dt = 1.0 / self.options.steps  # the values of flow_time, in one tensor
-        return torch.tensor([i * dt for i in range(self.options.steps)], dtype=torch.float32, device=self.device)
+        dt = 1.0 / self.euler_steps  # the values of flow_time, in one tensor
+        return torch.tensor([i * dt for i in range(self.euler_steps)], dtype=torch.float32, device=self.device)
 
     def time(self, step: int) -> TimeConditioning:
         """The expert's modulations at Euler step ``step`` (tau = step / steps)."""
         if self.options.precompute_time:
             return TimeConditioning(self.block_mods_JG1X[:, step : step + 1], self.final_mods_G1X[step : step + 1])
-        return self.model.expert.time_conditioning(flow_time(step, self.options.steps, 1, self.device))
+        return self.model.expert.time_conditioning(flow_time(step, self.euler_steps, 1, self.device))
 
     @torch.no_grad()
     def context(self, inputs: torch.Tensor, state_BS: torch.Tensor, prompt: Prompt | None = None) -> ActionContext:
@@ -338,7 +339,7 @@ class FastPolicyCore(nn.Module):
         def velocity(x_BKA: torch.Tensor, step: int) -> torch.Tensor:
             return self.velocity(x_BKA, step, cached or self._context(latents_BND, state_BS, prompt))
 
-        return euler_sample(velocity, noise_BKA.float(), self.options.steps)
+        return euler_sample(velocity, noise_BKA.float(), self.euler_steps)
 
     def _latents(self, inputs: torch.Tensor) -> torch.Tensor:
         return inputs if self.encoder is None else self._encode(inputs)

@@ -6,11 +6,13 @@
   cosine decay to 0 over ``trainer.estimated_stepping_batches``.
 * Flow noise and time are drawn from a generator seeded by (seed, global step), so an interrupted and resumed
   run reproduces the losses of an uninterrupted one.
-* Checkpoints carry, under ``"vjepa_wam"``: the stage, encoder (with the sha256 of its weights) and text-encoder
-  identity, normalization stats and the view names (``on_save_checkpoint``).
+* The model's settings are one object, ``wam`` (:class:`~vjepa_wam.models.config.WAMConfig`); the datamodule
+  receives the same object (linked by ``vjepa-wam``).
+* Checkpoints carry, under ``"vjepa_wam"``: the stage, the ``WAMConfig`` whole (``"wam"``), the encoder (with the
+  sha256 of its weights) and text-encoder identity, normalization stats and the view names (``on_save_checkpoint``).
 * ``setup`` runs before any step: it strict-loads the encoder weights (both latent modes) and compares the model
-  with its datamodule and latent cache (encoder, text encoder, views and their order, tubelets, state / action
-  widths, chunk, latent shapes), raising one line per problem that names the config field and the fix.
+  with its datamodule and latent cache (the same ``WAMConfig``, tubelets against the clip offsets, state / action
+  widths against the dataset, latent shapes), raising one line per problem that names the config field and the fix.
 
 Shape letters as in ``vjepa_wam/constants.py``.
 """
@@ -27,16 +29,12 @@ import torch.nn.functional as F
 from lightning.pytorch.cli import OptimizerCallable
 
 from vjepa_wam import constants as K
-from vjepa_wam.models.predictor import PredictorConfig, TokenGeometry
-from vjepa_wam.settings import POSITIVE_INT, SEED, Free, Nested, Range, check_settings
+from vjepa_wam.models.config import WAMConfig, as_wam_config
+from vjepa_wam.settings import SEED, Free, Nested, Range, check_settings
 
 CKPT_KEY = "vjepa_wam"
-DEFAULT_VIEWS = ("agentview", "wrist")
-
-
-def model_views(views: list[str] | None) -> list[str]:
-    """The model's camera order (None: LIBERO's agent view + wrist); the data section follows it."""
-    return list(views) if views else list(DEFAULT_VIEWS)
+#: where the model's settings live in a run's config (``--model.init_args.wam.encoder NAME``)
+WAM_SECTION = "model.init_args.wam"
 
 
 def cached_latent_shapes(directory) -> dict[str, list[int]]:
@@ -63,18 +61,8 @@ class StageModule(L.LightningModule):
     """Base of :class:`PredictorPretraining` and :class:`WorldActionTraining`.
 
     Args:
-        encoder: frozen visual encoder registry name (``vjepa-wam encoders`` lists them).
-        encoder_weights: local path (or hub id) of the official encoder weights; None = the entry's default
-            (random init for tiny entries).
-        image_size: encoder input resolution override (e.g. 256 for DROID); None = the entry's default.
-        text_encoder: frozen text encoder registry name.
-        text_encoder_path: local path (or hub id) of the text encoder weights.
-        views: camera names in model order (view embeddings are matched by these names on transfer); None:
-            LIBERO's ``["agentview", "wrist"]``.
-        context_tubelets: observed tubelets per view.
-        future_tubelets: predicted tubelets per view.
-        state_dim: proprioceptive state dims.
-        predictor: future-predictor hyper-parameters.
+        wam: the model's settings (:class:`~vjepa_wam.models.config.WAMConfig`: encoder, text encoder, views, widths,
+            chunk, tubelets, predictor, expert, Euler steps, blind); None: its defaults (the paper's LIBERO recipe).
         optimizer: optimizer factory (AdamW lr 1e-4, betas (0.9, 0.95), weight decay 0.01 by default).
         warmup_fraction: fraction of the scheduled steps spent in linear warm-up.
         warmup_steps: absolute warm-up steps; overrides ``warmup_fraction`` when set (DROID: 5000).
@@ -87,16 +75,7 @@ class StageModule(L.LightningModule):
     stage: str = ""
     #: declared ranges of the arguments (``vjepa_wam.settings``), checked before anything is built
     SETTINGS = {
-        "encoder": Free("a registry name: the encoder registry refuses an unknown one, suggesting the closest"),
-        "encoder_weights": Free("a path or hub id: strict-loaded at setup, a bad file names this field"),
-        "image_size": Range(lo=1, integer=True, optional=True, why="encoder input side in pixels; null: the entry's"),
-        "text_encoder": Free("a registry name: the text-encoder registry refuses an unknown one"),
-        "text_encoder_path": Free("a path or hub id, read by the text encoder"),
-        "views": Free("camera names: compared with the dataset's stored views at setup"),
-        "context_tubelets": POSITIVE_INT,
-        "future_tubelets": POSITIVE_INT,
-        "state_dim": POSITIVE_INT,
-        "predictor": Nested(PredictorConfig),
+        "wam": Nested(WAMConfig),
         "optimizer": Free("an optimizer class and its arguments: the optimizer checks them"),
         "warmup_fraction": Range(lo=0, hi=1, why="a fraction of the scheduled steps"),
         "warmup_steps": Range(lo=0, integer=True, optional=True, why="null: warmup_fraction"),
@@ -107,16 +86,7 @@ class StageModule(L.LightningModule):
 
     def __init__(
         self,
-        encoder: str = "vjepa2_1_vitl16",
-        encoder_weights: str | None = None,
-        image_size: int | None = None,
-        text_encoder: str = "t5_v1_1_xxl",
-        text_encoder_path: str | None = None,
-        views: list[str] | None = None,
-        context_tubelets: int = 1,
-        future_tubelets: int = 4,
-        state_dim: int = 8,
-        predictor: PredictorConfig | None = None,
+        wam: WAMConfig | None = None,
         optimizer: OptimizerCallable = default_optimizer,
         warmup_fraction: float = 0.05,
         warmup_steps: int | None = None,
@@ -125,23 +95,16 @@ class StageModule(L.LightningModule):
         lr_multipliers: dict[str, float] | None = None,
     ) -> None:
         super().__init__()
-        self.save_hyperparameters(ignore=["optimizer"])
+        self.wam = as_wam_config(wam, WAM_SECTION)
+        self.save_hyperparameters(ignore=["optimizer", "wam"])
+        self.hparams.wam = self.wam  # recorded whole (and as plain values in the checkpoint's vjepa_wam entry)
         check_settings("model.init_args", type(self), self.hparams)
-        from vjepa_wam.encoders import encoder_entry
-        from vjepa_wam.text import text_encoder_dim
-
         self.hparams.seed = K.run_seed(seed)  # resolved once, so a resumed run draws the same noise
-        self.views = model_views(views)
-        contract = encoder_entry(encoder).contract
-        self.encoder_contract = contract if image_size is None else dataclasses.replace(contract, resolution=image_size)
-        self.text_dim = text_encoder_dim(text_encoder)
-        self.geometry = TokenGeometry(
-            views=len(self.views),
-            grid=self.encoder_contract.grid,
-            context_tubelets=context_tubelets,
-            future_tubelets=future_tubelets,
-        )
-        self.predictor_cfg = predictor or PredictorConfig()
+        self.views = list(self.wam.views)
+        self.encoder_contract = self.wam.encoder_contract()
+        self.text_dim = self.wam.text_dim()
+        self.geometry = self.wam.geometry()
+        self.predictor_cfg = self.wam.predictor
         self.optimizer_factory = optimizer
         self.normalizer_state: dict | None = None
         self.__dict__["_frozen_encoder"] = None  # outside the module tree: never checkpointed
@@ -150,16 +113,13 @@ class StageModule(L.LightningModule):
     def load_frozen_encoder(self):
         """Build the frozen encoder on the CPU, strictly loading ``encoder_weights``; a bad file names the field."""
         if self.__dict__["_frozen_encoder"] is None:
-            from vjepa_wam.encoders import build_encoder
-
-            hp = self.hparams
-            overrides = {} if hp.image_size is None else {"resolution": hp.image_size}
+            wam = self.wam
             try:
-                self.__dict__["_frozen_encoder"] = build_encoder(hp.encoder, weights=hp.encoder_weights, **overrides)
+                self.__dict__["_frozen_encoder"] = wam.build_encoder()
             except (ValueError, FileNotFoundError) as err:
-                if hp.encoder_weights is None:
+                if wam.encoder_weights is None:
                     raise
-                raise type(err)(f"model.init_args.encoder_weights {hp.encoder_weights} ({hp.encoder}): {err}") from err
+                raise type(err)(f"{WAM_SECTION}.encoder_weights {wam.encoder_weights} ({wam.encoder}): {err}") from err
         return self.__dict__["_frozen_encoder"]
 
     @property
@@ -169,7 +129,7 @@ class StageModule(L.LightningModule):
     # -- setup-time checks ------------------------------------------------------------------------
     def setup(self, stage: str) -> None:
         """Before any step: strict-load the encoder weights, then compare the model with its datamodule."""
-        if self.hparams.encoder_weights is not None:
+        if self.wam.encoder_weights is not None:
             self.load_frozen_encoder()
         from vjepa_wam.data.datamodules import WAMDataModule
 
@@ -181,36 +141,27 @@ class StageModule(L.LightningModule):
 
     def check_data(self, dm) -> list[str]:
         """Problems between this model and a :class:`~vjepa_wam.data.datamodules.WAMDataModule`, one line each."""
-        hp = self.hparams
-        problems = [
-            f"data.init_args.{name} {theirs!r} differs from model.init_args.{name} {ours!r}: the data section "
-            f"follows the model section (drop data.init_args.{name})"
-            for name, ours, theirs in (("encoder", hp.encoder, dm.encoder),
-                                       ("image_size", hp.image_size, dm.image_size),
-                                       ("encoder_weights", hp.encoder_weights, dm.encoder_weights),
-                                       ("text_encoder", hp.text_encoder, dm.text_encoder))
-            if ours != theirs
-        ]
-        if problems:
-            return problems
-        if dm.views != self.views:
-            problems.append(f"model.init_args.views {self.views} but the data yields {dm.views}: rollouts would feed "
-                            f"each camera into another's slot; set data.init_args.views {self.views} (or drop it)")
+        wam = self.wam
+        if dm.wam != wam:
+            differ = [f.name for f in dataclasses.fields(wam) if getattr(dm.wam, f.name) != getattr(wam, f.name)]
+            return [f"data.init_args.wam differs from {WAM_SECTION} in {differ}: the data section follows the model "
+                    f"section (drop data.init_args.wam)"]
+        problems = []
         g = self.geometry
         for name, ours, theirs in (("context_tubelets", g.context_tubelets, dm.spec.context_tubelets),
                                    ("future_tubelets", g.future_tubelets, dm.spec.future_tubelets)):
             if ours != theirs:
                 offsets = list(dm.spec.clip_offsets)
-                problems.append(f"model.init_args.{name} {ours} but data.init_args.clip_offsets {offsets} "
+                problems.append(f"{WAM_SECTION}.{name} {ours} but data.init_args.clip_offsets {offsets} "
                                 f"(context_frames {dm.spec.context_frames}) give {theirs}: "
-                                f"set --model.init_args.{name} {theirs}")
-        if dm.state_dim != hp.state_dim:
-            problems.append(f"model.init_args.state_dim {hp.state_dim} but the dataset's state is {dm.state_dim}-d "
-                            f"({dm.root}/manifest.json): set --model.init_args.state_dim {dm.state_dim}")
+                                f"set --{WAM_SECTION}.{name} {theirs}")
+        if dm.state_dim != wam.state_dim:
+            problems.append(f"{WAM_SECTION}.state_dim {wam.state_dim} but the dataset's state is {dm.state_dim}-d "
+                            f"({dm.root}/manifest.json): set --{WAM_SECTION}.state_dim {dm.state_dim}")
         if dm.text_dim != self.text_dim:
-            problems.append(f"model.init_args.text_encoder {hp.text_encoder!r} is {self.text_dim}-d but the prompt "
+            problems.append(f"{WAM_SECTION}.text_encoder {wam.text_encoder!r} is {self.text_dim}-d but the prompt "
                             f"cache holds {dm.text_dim}-d tokens: re-run `vjepa-wam-prep text --root {dm.root} "
-                            f"--text-encoder {hp.text_encoder}`")
+                            f"--text-encoder {wam.text_encoder}`")
         if dm.latents == "cached" and not problems:
             problems += self._check_latent_shapes(dm)
         return problems
@@ -221,9 +172,9 @@ class StageModule(L.LightningModule):
         g, dim = self.geometry, self.encoder_contract.dim
         expected = {"context": [g.context_tokens, dim], "target": [g.future_tokens, dim]}
         return [
-            f"latent cache {directory} holds {key} latents {list(shapes[key])} but model.init_args.encoder "
-            f"{self.hparams.encoder!r} (image_size {self.hparams.image_size}, views {self.views}) gives {want}: "
-            f"rebuild the cache with `vjepa-wam-prep latents --root {dm.root} --encoder {self.hparams.encoder}`"
+            f"latent cache {directory} holds {key} latents {list(shapes[key])} but {WAM_SECTION}.encoder "
+            f"{self.wam.encoder!r} (image_size {self.wam.image_size}, views {self.views}) gives {want}: "
+            f"rebuild the cache with `vjepa-wam-prep latents --root {dm.root} --config <this run's config>`"
             for key, want in expected.items()
             if key in shapes and list(shapes[key]) != want
         ]
@@ -232,7 +183,7 @@ class StageModule(L.LightningModule):
         """Fill CONTEXT_LATENTS / TARGET_LATENTS from VIDEO when the batch is online-mode."""
         if K.VIDEO in batch:
             video = batch.pop(K.VIDEO)
-            enc, ctx = self.frozen_encoder, self.hparams.context_tubelets
+            enc, ctx = self.frozen_encoder, self.wam.context_tubelets
             batch[K.CONTEXT_LATENTS] = enc.encode_context(video, ctx)
             batch[K.TARGET_LATENTS] = enc.encode_targets(video, ctx)
         for key in (K.CONTEXT_LATENTS, K.TARGET_LATENTS):
@@ -309,15 +260,17 @@ class StageModule(L.LightningModule):
         from vjepa_wam.encoders import encoder_entry
         from vjepa_wam.encoders.registry import weights_identity
 
-        hp = self.hparams
+        wam = self.wam
         return {
             "stage": self.stage,
-            "encoder": {"name": hp.encoder, "weights": hp.encoder_weights,
-                        "weights_sha256": weights_identity(hp.encoder, hp.encoder_weights), "image_size": hp.image_size,
-                        "contract_key": self.encoder_contract.key(), "family": encoder_entry(hp.encoder).family},
-            "text_encoder": {"name": hp.text_encoder, "path": hp.text_encoder_path},
+            "wam": wam.to_dict(),  # the model's settings, whole (PolicyConfig reads them back)
+            "encoder": {"name": wam.encoder, "weights": wam.encoder_weights,
+                        "weights_sha256": weights_identity(wam.encoder, wam.encoder_weights),
+                        "image_size": wam.image_size, "contract_key": self.encoder_contract.key(),
+                        "family": encoder_entry(wam.encoder).family},
+            "text_encoder": {"name": wam.text_encoder, "path": wam.text_encoder_path},
             "views": self.views,
-            "state_dim": hp.state_dim,
+            "state_dim": wam.state_dim,
         }
 
     def on_fit_start(self) -> None:

@@ -9,13 +9,13 @@ from __future__ import annotations
 import torch
 
 from vjepa_wam import constants as K
-from vjepa_wam.models.predictor import FuturePredictor
 from vjepa_wam.models.wam import future_l1
 from vjepa_wam.modules.base import StageModule
 
 
 class PredictorPretraining(StageModule):
-    """Future-latent pretraining of the predictor (all arguments: :class:`StageModule`)."""
+    """Future-latent pretraining of the predictor (all arguments: :class:`StageModule`; of ``wam``, the action
+    fields ``action_dim``, ``chunk``, ``expert``, ``euler_steps`` and ``blind`` are unused)."""
 
     stage = "predictor_pretraining"
 
@@ -23,9 +23,7 @@ class PredictorPretraining(StageModule):
         super().__init__(**kwargs)
         if not self.predictor_cfg.future_queries:
             raise ValueError("predictor pretraining needs future queries (predictor.future_queries=true)")
-        self.predictor = FuturePredictor(
-            self.encoder_contract.dim, self.text_dim, self.hparams.state_dim, self.geometry, self.predictor_cfg
-        )
+        self.predictor = self.wam.build_predictor()
 
     def _step(self, batch: dict, split: str) -> torch.Tensor:
         batch = self.latents(batch)

@@ -18,11 +18,9 @@ from lightning.pytorch.utilities import rank_zero_info
 
 from vjepa_wam import constants as K
 from vjepa_wam.checkpoint_file import read_checkpoint
-from vjepa_wam.models.action_expert import ActionExpertConfig
-from vjepa_wam.models.wam import WorldActionModel
-from vjepa_wam.modules.base import CKPT_KEY, StageModule
+from vjepa_wam.modules.base import CKPT_KEY, WAM_SECTION, StageModule
 from vjepa_wam.policy import WAMPolicy
-from vjepa_wam.settings import FLAG, POSITIVE_INT, Free, Nested, Range
+from vjepa_wam.settings import FLAG, Free, Range
 
 #: predictor state-dict prefixes whose shape (or meaning) follows the embodiment: the state projection of the
 #: condition sequence (LayerNorm + Linear over the state dims) and the per-camera view embeddings.
@@ -35,52 +33,35 @@ class WorldActionTraining(StageModule):
     """Predictor + flow-matching action expert trained jointly.
 
     Args:
-        action_dim: action dims.
-        chunk: action-chunk length.
-        expert: action-expert hyper-parameters.
         lambda_future: weight of the future-latent loss (1 in the paper; 0 = the no-future-loss control).
-        euler_steps: Euler steps of the action sampler at inference.
         init_predictor_from: predictor-pretraining checkpoint whose predictor initializes this run.
         view_map: this run's camera name -> the pretraining run's camera name, for view embeddings on transfer
             (unmatched views keep their fresh initialization).
         reinit_embodiment: on transfer, re-initialize the state projection and the view embeddings of the views not
             named in ``view_map`` even where the shapes match (another robot whose state has the same width but
             other meanings); shapes that differ are always re-initialized.
-        blind: zero every visual latent (the blind control of ``make demo-blind``).
-        **kwargs: :class:`StageModule` arguments.
+        **kwargs: :class:`StageModule` arguments (``wam``: the model's settings, chunk, expert and Euler steps
+            included).
     """
 
     stage = "world_action"
     SETTINGS = {
-        "action_dim": POSITIVE_INT,
-        "chunk": POSITIVE_INT,
-        "expert": Nested(ActionExpertConfig),
         "lambda_future": Range(lo=0, why="a loss weight: 1 in the paper, 0 turns the future loss off"),
-        "euler_steps": Range(lo=1, integer=True, why="Euler steps of the action sampler, 10 in the paper"),
         "init_predictor_from": Free("a checkpoint path: checked as a predictor_pretraining checkpoint"),
         "view_map": Free("camera name -> camera name: unmatched names keep their fresh initialization"),
         "reinit_embodiment": FLAG,
-        "blind": FLAG,
     }
 
     def __init__(
         self,
-        action_dim: int = 7,
-        chunk: int = 32,
-        expert: ActionExpertConfig | None = None,
         lambda_future: float = 1.0,
-        euler_steps: int = 10,
         init_predictor_from: str | None = None,
         view_map: dict[str, str] | None = None,
         reinit_embodiment: bool = False,
-        blind: bool = False,
         **kwargs,
     ) -> None:
         super().__init__(**kwargs)  # checks every argument against its declared range first
-        self.model = WorldActionModel(
-            self.encoder_contract.dim, self.text_dim, self.hparams.state_dim, action_dim, chunk,
-            self.geometry, self.predictor_cfg, expert or ActionExpertConfig(),
-        )
+        self.model = self.wam.build_model()
         if init_predictor_from:
             self.init_predictor_from(init_predictor_from)
 
@@ -94,10 +75,10 @@ class WorldActionTraining(StageModule):
         meta = ckpt[CKPT_KEY]
         if meta.get("stage") != "predictor_pretraining":
             raise ValueError(f"{path}: expected a predictor_pretraining checkpoint, found stage {meta.get('stage')!r}")
-        if meta["encoder"]["name"] != self.hparams.encoder:
+        if meta["encoder"]["name"] != self.wam.encoder:
             raise ValueError(
                 f"{path}: predictor was pretrained on encoder {meta['encoder']['name']!r}, this run uses "
-                f"model.init_args.encoder {self.hparams.encoder!r}: the latent spaces differ"
+                f"{WAM_SECTION}.encoder {self.wam.encoder!r}: the latent spaces differ"
             )
         src = {k.removeprefix("predictor."): v for k, v in ckpt["state_dict"].items() if k.startswith("predictor.")}
         dst = self.model.predictor.state_dict()
@@ -105,7 +86,7 @@ class WorldActionTraining(StageModule):
         mismatched = [k for k in src if k in dst and k not in embodiment and src[k].shape != dst[k].shape]
         missing = [k for k in dst if k not in src]
         if mismatched or missing:
-            raise ValueError(f"{path}: predictor does not fit this model (model.init_args.predictor / encoder / "
+            raise ValueError(f"{path}: predictor does not fit this model ({WAM_SECTION}.predictor / encoder / "
                              f"text_encoder differ from the pretraining run's): mismatched shapes {mismatched}, "
                              f"missing {missing}")
         state_keys = [k for k in dst if k.startswith(STATE_TENSORS)]
@@ -124,7 +105,7 @@ class WorldActionTraining(StageModule):
             "views": [f"{self.views[i]}<-{src_views[j]}" for i, j in view_rows],
             "fresh_views": fresh_views,
         }
-        state_note = (f"state projection re-initialized ({meta.get('state_dim', '?')}-d -> {self.hparams.state_dim}-d)"
+        state_note = (f"state projection re-initialized ({meta.get('state_dim', '?')}-d -> {self.wam.state_dim}-d)"
                       if fresh_state else "state projection transferred")
         msg = (f"initialized predictor from {path}: {len(report['transferred'])} tensors, views {report['views']}, "
                f"fresh views {fresh_views}, {state_note}; re-initialized {report['reinitialized']}; "
@@ -148,13 +129,9 @@ class WorldActionTraining(StageModule):
 
     def check_data(self, dm) -> list[str]:
         problems = super().check_data(dm)
-        chunk = self.model.expert.chunk
-        if dm.spec.chunk != chunk:
-            problems.append(f"model.init_args.chunk {chunk} but data.init_args.chunk {dm.spec.chunk}: the data section "
-                            "follows the model's chunk (drop data.init_args.chunk)")
-        if dm.action_dim != self.hparams.action_dim:
-            problems.append(f"model.init_args.action_dim {self.hparams.action_dim} but the dataset's actions are "
-                            f"{dm.action_dim}-d ({dm.root}/manifest.json): set --model.init_args.action_dim "
+        if not problems and dm.action_dim != self.wam.action_dim:
+            problems.append(f"{WAM_SECTION}.action_dim {self.wam.action_dim} but the dataset's actions are "
+                            f"{dm.action_dim}-d ({dm.root}/manifest.json): set --{WAM_SECTION}.action_dim "
                             f"{dm.action_dim}")
         return problems
 
@@ -167,7 +144,7 @@ class WorldActionTraining(StageModule):
     # -- steps ------------------------------------------------------------------------------------
     def latents(self, batch: dict) -> dict:
         batch = super().latents(batch)
-        if self.hparams.blind:
+        if self.wam.blind:
             batch[K.CONTEXT_LATENTS] = torch.zeros_like(batch[K.CONTEXT_LATENTS])
             batch[K.TARGET_LATENTS] = torch.zeros_like(batch[K.TARGET_LATENTS])
         return batch
@@ -191,7 +168,7 @@ class WorldActionTraining(StageModule):
         batch = self.latents(batch)
         actions = self.model.predict_actions(
             batch[K.CONTEXT_LATENTS], batch[K.TEXT_TOKENS], batch[K.TEXT_MASK], batch[K.STATE],
-            steps=self.hparams.euler_steps,
+            steps=self.wam.euler_steps,
         )
         return {K.SAMPLE_ID: batch.get(K.SAMPLE_ID), K.ACTIONS: actions}
 

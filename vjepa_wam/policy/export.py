@@ -47,22 +47,22 @@ def model_card(config: PolicyConfig, parameters: int, run: dict | None, evaluati
     data = ((run or {}).get("data") or {})
     data_line = (f"`{data.get('class_path', '?')}` with `{json.dumps(data.get('init_args', {}), sort_keys=True)}`"
                  if data else "not recorded (export with the run's `--config` to name it)")
-    train = config.training
+    train, m = config.training, config.model
     lines = [
         "---", "library_name: vjepa_wam", "license: mit", "pipeline_tag: robotics",
         "tags: [robotics, world-action-model, v-jepa, flow-matching, openpi]", "---", "",
         "# V-JEPA Policy world-action model", "",
         f"A future-latent predictor and a flow-matching action expert ({parameters / 1e6:.2f} M parameters) on the "
-        f"frozen `{config.encoder}` encoder and the `{config.text_encoder}` text encoder (rebuilt from their registry "
+        f"frozen `{m.encoder}` encoder and the `{m.text_encoder}` text encoder (rebuilt from their registry "
         "names; their weights, when they have local ones, are in `encoder/` and `text_encoder/`; `manifest.json` "
         "holds the sha256 of every file).", "",
         "## Inputs and outputs", "",
         "| | |", "|---|---|",
-        f"| views | {', '.join(config.views)} (uint8 RGB, resized to {config.encoder_contract().resolution} px) |",
+        f"| views | {', '.join(m.views)} (uint8 RGB, resized to {config.encoder_contract().resolution} px) |",
         f"| frames per view | the current one and the one {config.past_offset} control steps earlier |",
-        f"| state | {config.state_dim} values, raw (normalized inside, `{config.normalizer['mode']}`) |",
-        f"| actions | a chunk of {config.chunk} x {config.action_dim}, raw (denormalized) |",
-        f"| sampler | {config.euler_steps} Euler steps of the flow |", "",
+        f"| state | {m.state_dim} values, raw (normalized inside, `{config.normalizer['mode']}`) |",
+        f"| actions | a chunk of {m.chunk} x {m.action_dim}, raw (denormalized) |",
+        f"| sampler | {m.euler_steps} Euler steps of the flow |", "",
         "## Training", "",
         f"Stage `{train.get('stage', '?')}`, {train.get('global_step', '?')} optimizer steps "
         f"(epoch {train.get('epoch', '?')}). Data: {data_line}.", "",
@@ -174,9 +174,9 @@ def export(ckpt_path: str | Path, out: str | Path, eval_json: str | Path | None 
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().contiguous().clone() for k, v in state.items()}
     (out / MANIFEST).unlink(missing_ok=True)  # an export being rewritten is not a complete one
-    encoder_weights = config.encoder_weights or encoder_entry(config.encoder).default_weights
-    config = dataclasses.replace(config, encoder_weights=_bundle(encoder_weights, out, ENCODER_DIR),
-                                 text_encoder_path=_bundle(config.text_encoder_path, out, TEXT_DIR))
+    encoder_weights = config.model.encoder_weights or encoder_entry(config.model.encoder).default_weights
+    config = with_model_paths(config, _bundle(encoder_weights, out, ENCODER_DIR),
+                              _bundle(config.model.text_encoder_path, out, TEXT_DIR))
     with atomic_path(out / WEIGHTS) as tmp:
         save_file(tensors, str(tmp), metadata={"format": "pt"})
     write_json_atomic(out / CONFIG, config.to_dict(), indent=2, sort_keys=False)
@@ -185,6 +185,12 @@ def export(ckpt_path: str | Path, out: str | Path, eval_json: str | Path | None 
         _readable(out / name)
     write_manifest(out)
     return out
+
+
+def with_model_paths(config: PolicyConfig, encoder_weights: str | None, text_encoder_path: str | None) -> PolicyConfig:
+    """``config`` whose model reads its encoder and text-encoder weights from these paths."""
+    model = dataclasses.replace(config.model, encoder_weights=encoder_weights, text_encoder_path=text_encoder_path)
+    return dataclasses.replace(config, model=model)
 
 
 def _local(directory: Path, path: str | None) -> str | None:
@@ -208,8 +214,8 @@ def read_export_with_identity(directory: str | Path) -> tuple[PolicyConfig, dict
             raise FileNotFoundError(f"{directory / name} not found: is {directory} a `vjepa-wam export` folder?")
     identity = verify_manifest(directory)
     config = read_config(directory / CONFIG)
-    config = dataclasses.replace(config, encoder_weights=_local(directory, config.encoder_weights),
-                                 text_encoder_path=_local(directory, config.text_encoder_path))
+    config = with_model_paths(config, _local(directory, config.model.encoder_weights),
+                              _local(directory, config.model.text_encoder_path))
     return config, load_file(str(directory / WEIGHTS)), identity
 
 

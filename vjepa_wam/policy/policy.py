@@ -77,7 +77,7 @@ class WAMPolicy:
         device: where to run; None = the model's device.
         noise_seed: seed of the per-episode flow noise (:class:`EpisodeNoise`); None draws from torch's global
             generator (rollouts then differ from run to run).
-        options: inference-core switches (``steps`` is set to ``euler_steps``); None: fp32, every exact rewrite.
+        options: inference-core switches; None: fp32, every exact rewrite.
         past_offset: control steps between the past and the current frame the model expects (metadata only).
         prompt_cache: most instructions whose embedding and text K/V are kept (least recently used dropped first).
     """
@@ -89,8 +89,8 @@ class WAMPolicy:
         text_encoder,
         normalizer: Normalizer,
         views: Sequence[str],
-        euler_steps: int = 10,
-        blind: bool = False,
+        euler_steps: int,
+        blind: bool,
         device: torch.device | str | None = None,
         noise_seed: int | None = 0,
         options: InferenceOptions | None = None,
@@ -105,8 +105,8 @@ class WAMPolicy:
         self.encoder = encoder.to(self.device)
         self.text_encoder = text_encoder.to(self.device)
         self.normalizer, self.views, self.blind, self.past_offset = normalizer, list(views), blind, past_offset
-        options = (options or InferenceOptions()).replace(steps=euler_steps)
-        self.core = FastPolicyCore(model.to(self.device), None if blind else self.encoder, options)
+        self.core = FastPolicyCore(model.to(self.device), None if blind else self.encoder, options,
+                                   euler_steps=euler_steps)
         if prompt_cache < 1:
             raise ValueError(f"prompt_cache must be >= 1, got {prompt_cache}")
         self.prompt_cache = prompt_cache
@@ -126,10 +126,10 @@ class WAMPolicy:
 
         if module.normalizer_state is None:
             raise ValueError("the module carries no normalization statistics (train it with a datamodule first)")
-        hp = module.hparams
-        text = build_text_encoder(hp.text_encoder, hp.text_encoder_path, device=module.device)
+        wam = module.wam
+        text = build_text_encoder(wam.text_encoder, wam.text_encoder_path, device=module.device)
         return cls(module.model, module.frozen_encoder, text, Normalizer.from_state_dict(module.normalizer_state),
-                   module.views, hp.euler_steps, hp.blind, module.device, noise_seed)
+                   wam.views, wam.euler_steps, wam.blind, module.device, noise_seed)
 
     @classmethod
     def from_config(cls, config: PolicyConfig, state_dict: dict[str, torch.Tensor], device: str = "cpu",
@@ -139,7 +139,8 @@ class WAMPolicy:
         model = config.build_model()
         model.load_state_dict(state_dict, strict=True)
         return cls(model.eval(), config.build_encoder(device), config.build_text_encoder(device),
-                   config.build_normalizer(), config.views, config.euler_steps, config.blind, device, noise_seed,
+                   config.build_normalizer(), config.model.views, config.model.euler_steps, config.model.blind, device,
+                   noise_seed,
                    options, config.past_offset, prompt_cache)
 
     @classmethod
@@ -207,7 +208,7 @@ class WAMPolicy:
         targets = stack_prefixes(prefixes, self.chunk, lambda a: self.normalizer.normalize_actions(a).float(),
                                  self.device)
         velocity = self.core.velocity_fn(self.core.context(inputs, state_BS, prompt))
-        return rtc_sample(velocity, noise_BKA.float(), *targets, steps=self.core.options.steps)
+        return rtc_sample(velocity, noise_BKA.float(), *targets, steps=self.core.euler_steps)
 
     def _video(self, requests) -> torch.Tensor:
         """(B, V, 2, C, H, W) uint8 in the model's view order (by name, else by position)."""

@@ -16,44 +16,31 @@ import torch
 
 from vjepa_wam.io import read_json
 from vjepa_wam.data.normalization import Normalizer
-from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry, WorldActionModel
-from vjepa_wam.settings import FLAG, POSITIVE_INT, Free, Nested, Range, Setting, check_settings
+from vjepa_wam.models.config import WAMConfig
+from vjepa_wam.models.wam import WorldActionModel
+from vjepa_wam.settings import POSITIVE_INT, Free, Nested, Setting, check_settings
 
 CKPT_KEY = "vjepa_wam"  # the checkpoint entry the training stages write (``vjepa_wam.modules.base``)
-FORMAT = "vjepa_wam.policy/1"
+FORMAT = "vjepa_wam.policy/2"
+#: formats this version refuses, with what to do instead
+OLDER_FORMATS = ("vjepa_wam.policy/1",)
 # Control steps between the context tubelet's two frames (docs/reference.md "Token geometry": frames t-4 and t).
 PAST_OFFSET = 4
 
 
-def _plain(cfg: Any) -> dict[str, Any]:
-    return dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else dict(cfg or {})
-
-
 @dataclass
 class PolicyConfig:
-    """Everything a trained world-action policy needs besides its weights.
+    """Everything a trained world-action policy needs besides its weights: the model's settings plus what is not a
+    model fact.
 
     Args:
-        encoder: frozen visual encoder registry name.
-        encoder_weights: its weights path (None: the registry's seeded init, the tiny variants).
-        image_size: encoder input side override (None: the entry's).
+        model: the model's settings (:class:`WAMConfig`: encoder, text encoder, views, widths, chunk, tubelets,
+            predictor, expert, Euler steps, blind), as the checkpoint recorded them.
         encoder_contract_key: the preprocessing contract's key the policy was trained with.
-        text_encoder: frozen text encoder registry name.
-        text_encoder_path: its weights path (None: the entry's default).
-        views: camera names in model order.
-        state_dim: proprioceptive state dims.
-        action_dim: action dims.
-        chunk: action chunk length.
-        context_tubelets: observed tubelets per view (1: frames t - past_offset and t).
-        future_tubelets: predicted tubelets per view.
-        predictor: ``PredictorConfig`` fields.
-        expert: ``ActionExpertConfig`` fields.
-        euler_steps: Euler steps of the action sampler.
-        blind: every visual latent zeroed (the blind control).
         normalizer: ``{"mode", "actions_low", "actions_high", "state_low", "state_high"}`` (lists).
         past_offset: control steps between the past and the current frame of an observation.
-        encoder_weights_sha256: sha256 of the encoder weights the policy was trained with (None: the seeded init,
-            or an export older than this field): the rebuilt encoder's weights must match it.
+        encoder_weights_sha256: sha256 of the encoder weights the policy was trained with (None: the seeded init):
+            the rebuilt encoder's weights must match it.
         training: provenance (stage, global step, epoch), for the model card.
         embodiment: what the actions mean on the robot, for clients: ``control_hz`` (the rate the chunk's steps
             are executed at), ``action_space`` (e.g. ``"delta end-effector pose + gripper"``), ``gripper``
@@ -62,38 +49,16 @@ class PolicyConfig:
     """
 
     SETTINGS: ClassVar[dict[str, Setting]] = {
-        "encoder": Free("a registry name: the encoder registry refuses an unknown one"),
-        "encoder_weights": Free("a path, compared by content with encoder_weights_sha256"),
-        "image_size": Range(lo=1, integer=True, optional=True),
+        "model": Nested(WAMConfig),
         "encoder_contract_key": Free("compared with the rebuilt encoder's contract"),
-        "text_encoder": Free("a registry name"), "text_encoder_path": Free("a path or hub id"),
-        "views": Free("camera names, checked against each observation"),
-        "state_dim": POSITIVE_INT, "action_dim": POSITIVE_INT, "chunk": POSITIVE_INT,
-        "context_tubelets": POSITIVE_INT, "future_tubelets": POSITIVE_INT,
-        "predictor": Nested(PredictorConfig), "expert": Nested(ActionExpertConfig),
-        "euler_steps": Range(lo=1, integer=True, why="Euler steps of the action sampler"), "blind": FLAG,
         "normalizer": Free("statistics, checked by the normalizer"), "past_offset": POSITIVE_INT,
         "encoder_weights_sha256": Free("a hex digest, compared with the weights"),
         "training": Free("provenance for the model card, never read back"),
         "embodiment": Free("what the actions mean on the robot, for clients (control_hz > 0 checked by its flag)"),
     }
 
-    encoder: str
-    encoder_weights: str | None
-    image_size: int | None
+    model: WAMConfig
     encoder_contract_key: str
-    text_encoder: str
-    text_encoder_path: str | None
-    views: list[str]
-    state_dim: int
-    action_dim: int
-    chunk: int
-    context_tubelets: int
-    future_tubelets: int
-    predictor: dict[str, Any]
-    expert: dict[str, Any]
-    euler_steps: int
-    blind: bool
     normalizer: dict[str, Any]
     past_offset: int = PAST_OFFSET
     encoder_weights_sha256: str | None = None
@@ -103,23 +68,20 @@ class PolicyConfig:
     # -- reading ---------------------------------------------------------------------------------------
     @classmethod
     def from_checkpoint(cls, ckpt: dict[str, Any], source: str = "checkpoint") -> PolicyConfig:
-        """The config of a world-action training checkpoint (``torch.load`` of a ``.ckpt``)."""
-        meta, hp = ckpt.get(CKPT_KEY) or {}, ckpt.get("hyper_parameters") or {}
+        """The config of a world-action training checkpoint (``torch.load`` of a ``.ckpt``): the recorded
+        ``WAMConfig`` and the encoder identity and statistics of its ``vjepa_wam`` entry."""
+        meta = ckpt.get(CKPT_KEY) or {}
         if meta.get("stage") != "world_action":
             raise ValueError(f"{source}: a policy needs a world_action checkpoint, found stage {meta.get('stage')!r}")
+        if "wam" not in meta:
+            raise ValueError(f"{source}: the checkpoint records no model config ({CKPT_KEY}.wam): it was written by an "
+                             "older vjepa_wam, before the model's settings were one object; retrain it with this one")
         if not meta.get("normalizer"):
             raise ValueError(f"{source}: the checkpoint carries no normalization statistics (train with a datamodule)")
-        norm = meta["normalizer"]
-        enc = meta["encoder"]
+        norm, enc = meta["normalizer"], meta["encoder"]
         return cls(
-            encoder=enc["name"], encoder_weights=enc.get("weights"), image_size=enc.get("image_size"),
-            encoder_weights_sha256=enc.get("weights_sha256"),
-            encoder_contract_key=enc["contract_key"], text_encoder=meta["text_encoder"]["name"],
-            text_encoder_path=meta["text_encoder"].get("path"), views=list(meta["views"]),
-            state_dim=int(hp["state_dim"]), action_dim=int(hp["action_dim"]), chunk=int(hp["chunk"]),
-            context_tubelets=int(hp["context_tubelets"]), future_tubelets=int(hp["future_tubelets"]),
-            predictor=_plain(hp.get("predictor")), expert=_plain(hp.get("expert")),
-            euler_steps=int(hp["euler_steps"]), blind=bool(hp.get("blind", False)),
+            model=WAMConfig.from_dict(meta["wam"], f"{source}: {CKPT_KEY}.wam"),
+            encoder_weights_sha256=enc.get("weights_sha256"), encoder_contract_key=enc["contract_key"],
             normalizer={"mode": norm["_extra_state"]["mode"],
                         **{k: norm[k].tolist() for k in ("actions_low", "actions_high", "state_low", "state_high")}},
             training={"stage": meta["stage"], "global_step": ckpt.get("global_step"), "epoch": ckpt.get("epoch")},
@@ -127,7 +89,11 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> PolicyConfig:
-        """Strict: a missing or an unknown field is an error naming it."""
+        """Strict: a missing or an unknown field (of the model's settings too) is an error naming it."""
+        if data.get("format") in OLDER_FORMATS:
+            raise ValueError(f"{source}: format {data.get('format')!r} is an older export (the model's settings "
+                             f"flat); this version reads {FORMAT!r}: re-export the checkpoint with `vjepa-wam export "
+                             "--ckpt_path CKPT --out DIR`")
         if data.get("format") != FORMAT:
             raise ValueError(f"{source}: format {data.get('format')!r}, expected {FORMAT!r}")
         fields = {f.name for f in dataclasses.fields(cls)}
@@ -138,11 +104,13 @@ class PolicyConfig:
         )  # fmt: skip
         if unknown or missing:
             raise ValueError(f"{source}: unknown fields {unknown}, missing fields {missing}")
+        body["model"] = WAMConfig.from_dict(body["model"], f"{source}: model")
         return cls(**body).checked(source)
 
     def checked(self, source: str) -> PolicyConfig:
         """Itself, once every field is within its declared range (``vjepa_wam.settings``); ``source`` names it."""
         check_settings(source, PolicyConfig, vars(self))
+        self.model.checked(f"{source}: model")
         return self
 
     def to_dict(self) -> dict[str, Any]:
@@ -150,40 +118,29 @@ class PolicyConfig:
 
     # -- building --------------------------------------------------------------------------------------
     def encoder_contract(self):
-        from vjepa_wam.encoders import encoder_entry
-
-        contract = encoder_entry(self.encoder).contract
-        return contract if self.image_size is None else dataclasses.replace(contract, resolution=self.image_size)
+        return self.model.encoder_contract()
 
     def build_model(self) -> WorldActionModel:
-        from vjepa_wam.text import text_encoder_dim
-
-        contract = self.encoder_contract()
-        geometry = TokenGeometry(len(self.views), contract.grid, self.context_tubelets, self.future_tubelets)
-        return WorldActionModel(
-            contract.dim, text_encoder_dim(self.text_encoder), self.state_dim, self.action_dim, self.chunk, geometry,
-            PredictorConfig(**self.predictor), ActionExpertConfig(**self.expert),
-        )  # fmt: skip
+        return self.model.build_model()
 
     def build_encoder(self, device: str | torch.device = "cpu"):
         """The frozen encoder, rebuilt; its contract must be the one the policy was trained with."""
-        from vjepa_wam.encoders import build_encoder
         from vjepa_wam.encoders.registry import encoder_entry, weights_identity
 
+        m = self.model
         if self.encoder_weights_sha256 is not None:
-            found = weights_identity(self.encoder, self.encoder_weights)
+            found = weights_identity(m.encoder, m.encoder_weights)
             if found != self.encoder_weights_sha256:
-                shipped = encoder_entry(self.encoder).default_weights
-                where = self.encoder_weights or shipped or "its seeded init (no weights)"
+                shipped = encoder_entry(m.encoder).default_weights
+                where = m.encoder_weights or shipped or "its seeded init (no weights)"
                 raise ValueError(
-                    f"encoder {self.encoder!r}: {where} now has sha256 {found}, the policy was trained with "
+                    f"encoder {m.encoder!r}: {where} now has sha256 {found}, the policy was trained with "
                     f"{self.encoder_weights_sha256}: its latents would differ. Restore those weights (or retrain)"
                 )
-        overrides = {} if self.image_size is None else {"resolution": self.image_size}
-        encoder = build_encoder(self.encoder, weights=self.encoder_weights, device=device, **overrides)
+        encoder = m.build_encoder(device=device)
         if encoder.contract.key() != self.encoder_contract_key:
             raise ValueError(
-                f"encoder {self.encoder!r} now has preprocessing contract {encoder.contract.key()}, the policy was "
+                f"encoder {m.encoder!r} now has preprocessing contract {encoder.contract.key()}, the policy was "
                 f"trained with {self.encoder_contract_key}: its latents would differ"
             )
         return encoder
@@ -191,7 +148,7 @@ class PolicyConfig:
     def build_text_encoder(self, device: str | torch.device = "cpu"):
         from vjepa_wam.text import build_text_encoder
 
-        return build_text_encoder(self.text_encoder, self.text_encoder_path, device=device)
+        return build_text_encoder(self.model.text_encoder, self.model.text_encoder_path, device=device)
 
     def build_normalizer(self) -> Normalizer:
         n = self.normalizer
@@ -235,17 +192,26 @@ def read_config(path: str | Path) -> PolicyConfig:
     return PolicyConfig.from_dict(read_json(path), str(path))
 
 
+#: model settings that are paths on the training machine: the served weights are compared by content instead
+PATH_FIELDS = ("encoder_weights", "text_encoder_path")
+
+
 def check_run_config(config: PolicyConfig, run: dict[str, Any], source: str) -> PolicyConfig:
-    """``config`` checked against a run's merged YAML (``--config`` files): every model setting the YAML names must
-    be the checkpoint's (one clear error naming the field otherwise); the data's ``clip_offsets`` give the past
-    frame's offset.  Returns the config with that offset."""
-    model = (run.get("model") or {}).get("init_args") or {}
-    ours = {"encoder": config.encoder, "text_encoder": config.text_encoder, "views": config.views,
-            "state_dim": config.state_dim, "action_dim": config.action_dim, "chunk": config.chunk,
-            "context_tubelets": config.context_tubelets, "future_tubelets": config.future_tubelets,
-            "blind": config.blind}  # fmt: skip
-    differ = [f"model.init_args.{k}: config {model[k]!r}, checkpoint {v!r}" for k, v in ours.items()
-              if k in model and model[k] != v]
+    """``config`` checked against a run's merged YAML (``--config`` files): every model setting the YAML names
+    (``model.init_args.wam``) must be the checkpoint's (one clear error naming the field otherwise); the data's
+    ``clip_offsets`` give the past frame's offset.  Returns the config with that offset."""
+    named = ((run.get("model") or {}).get("init_args") or {}).get("wam") or {}
+    ours = config.model.to_dict()
+    differ = []
+    for key, value in named.items():
+        if key in PATH_FIELDS:
+            continue
+        mine = ours.get(key)
+        if isinstance(value, dict) and isinstance(mine, dict):  # predictor / expert: the fields the YAML names
+            differ += [f"model.init_args.wam.{key}.{k}: config {v!r}, checkpoint {mine.get(k)!r}"
+                       for k, v in value.items() if mine.get(k) != v]
+        elif key in ours and mine != value:
+            differ.append(f"model.init_args.wam.{key}: config {value!r}, checkpoint {mine!r}")
     if differ:
         raise ValueError(f"{source} does not describe this checkpoint: " + "; ".join(differ))
     offsets = ((run.get("data") or {}).get("init_args") or {}).get("clip_offsets")

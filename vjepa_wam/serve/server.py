@@ -67,7 +67,7 @@ def metadata(policy: WAMPolicy, spec: ObservationSpec, call_stride: int, limits:
             "how": RESIZE_HOW[limits.resize],
         },
         "state_dim": policy.state_dim, "action_dim": policy.action_dim, "chunk": policy.chunk,
-        "action_horizon": policy.chunk, "euler_steps": policy.core.options.steps,
+        "action_horizon": policy.chunk, "euler_steps": policy.core.euler_steps,
         "execution_horizon": call_stride,
         "control_hz": embodiment.get("control_hz"), "action_space": embodiment.get("action_space"),
         "gripper": embodiment.get("gripper"),
