@@ -83,7 +83,7 @@ def main() -> None:
     model, inputs = build()
     noise = torch.randn(CONFIG["batch"], CONFIG["chunk"], CONFIG["action_dim"])
     steps = args.euler_steps
-    cores = {name: FastPolicyCore(model, None, InferenceOptions(steps=steps, cached_interface=name == "cached"))
+    cores = {name: FastPolicyCore(model, None, InferenceOptions(cached_interface=name == "cached"), euler_steps=steps)
              for name in ("cached", "naive")}
     for core in cores.values():
         core.set_prompt(inputs[1], inputs[2])

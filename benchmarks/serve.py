@@ -51,26 +51,22 @@ def synthetic_export(out: Path, name: str) -> Path:
     from benchmarks.setup import CPU, REFERENCE
     from vjepa_wam.encoders import encoder_entry
     from vjepa_wam.models import ActionExpertConfig, PredictorConfig
+    from vjepa_wam.models.config import WAMConfig
     from vjepa_wam.policy.policy_config import PolicyConfig
     from vjepa_wam.policy.export import CONFIG, WEIGHTS, write_manifest
 
     r = {"reference": REFERENCE, "cpu": CPU}[name]
-    contract = encoder_entry(r.encoder).contract
-    image_size = None if r.resolution == contract.resolution else r.resolution
-    if image_size is not None:
-        import dataclasses
-
-        contract = dataclasses.replace(contract, resolution=image_size)
+    image_size = None if r.resolution == encoder_entry(r.encoder).contract.resolution else r.resolution
     unit = {"mode": "quantile", "actions_low": [-1.0] * r.action_dim, "actions_high": [1.0] * r.action_dim,
             "state_low": [-1.0] * r.state_dim, "state_high": [1.0] * r.state_dim}
-    config = PolicyConfig(
-        encoder=r.encoder, encoder_weights=None, image_size=image_size, encoder_contract_key=contract.key(),
-        text_encoder="tiny_text", text_encoder_path=None, views=["head", "left_wrist", "right_wrist"][: r.views],
-        state_dim=r.state_dim, action_dim=r.action_dim, chunk=r.chunk, context_tubelets=1,
-        future_tubelets=r.future_tubelets, predictor={**PredictorConfig().__dict__, **r.predictor},
-        expert={**ActionExpertConfig().__dict__, **r.expert}, euler_steps=10, blind=False, normalizer=unit,
-        training={"stage": "random init (latency only)"},
+    model = WAMConfig(
+        encoder=r.encoder, image_size=image_size, text_encoder="tiny_text",
+        views=["head", "left_wrist", "right_wrist"][: r.views], state_dim=r.state_dim, action_dim=r.action_dim,
+        chunk=r.chunk, future_tubelets=r.future_tubelets, predictor=PredictorConfig(**r.predictor),
+        expert=ActionExpertConfig(**r.expert),
     )  # fmt: skip
+    config = PolicyConfig(model=model, encoder_contract_key=model.encoder_contract().key(), normalizer=unit,
+                          training={"stage": "random init (latency only)"})
     out.mkdir(parents=True, exist_ok=True)
     save_file({k: v.contiguous() for k, v in config.build_model().state_dict().items()}, str(out / WEIGHTS))
     (out / CONFIG).write_text(json.dumps(config.to_dict()))
