@@ -64,7 +64,9 @@ def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
     from vjepa_wam import demo
 
     cfg = yaml.safe_load((REPO / "configs/demo.yaml").read_text())
-    assert cfg["model"]["init_args"]["encoder"] == demo.ENCODER and "encoder" not in cfg["data"]["init_args"]
+    wam = cfg["model"]["init_args"]["wam"]
+    assert (wam["encoder"], int(wam["chunk"])) == (demo.ENCODER, int(demo.CHUNK))
+    assert "wam" not in cfg["data"]["init_args"]
 
 
 def test_shipped_configs_set_the_model_settings_in_the_model_section_only():
