@@ -50,7 +50,7 @@ model:
     expert: {depth: 3, dim: 64, heads: 4, head_dim: 24, cond_heads: 2, mlp_hidden: 256, time_embed_dim: 64}
     optimizer:
       class_path: torch.optim.AdamW
-      init_args: {lr: 2.0e-3, betas: [0.9, 0.95], weight_decay: 0.01}
+      init_args: {lr: 2.0e-3, betas: [0.9, 0.95], weight_decay: 0.01, fused: true}   # fused: one kernel per step on a CPU
     warmup_fraction: 0.05
     latent_map_every_n_steps: 250
 data:

@@ -301,7 +301,9 @@ class StageModule(L.LightningModule):
     def log_future_metrics(self, split: str, pred_BND: torch.Tensor | None, target_BND: torch.Tensor | None) -> None:
         if pred_BND is None or target_BND is None:
             return
-        cos = F.cosine_similarity(pred_BND.float(), target_BND.float(), dim=-1).mean()
+        with torch.no_grad():  # a metric: no graph (F.cosine_similarity cost 5 ms a step of the demo's fit here)
+            cos = (F.normalize(pred_BND.detach().float(), dim=-1) * F.normalize(target_BND.float(), dim=-1)).sum(-1)
+        cos = cos.mean()
         self.log(f"{split}/future_cos", cos, on_step=split == "train", on_epoch=split != "train", sync_dist=True)
 
     # -- checkpoints ----------------------------------------------------------------------------

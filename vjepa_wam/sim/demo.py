@@ -3,8 +3,8 @@
 A Panda on a table (robosuite 1.4's ``Stack`` scene, its 4 cm red cube resized to the green one's 5 cm).  Each
 cube has its own row across the table (``ROW_X``: the red one farther from the camera, the green one nearer)
 and lies in one of four cells along it (``CELL_Y``: 13 cm apart, +/-1 cm jitter, random yaw).  The gripper
-starts at a random point above the table behind both rows (``START_X``/``START_Y``, reached by unrendered
-controller steps at reset), so that neither the start state nor the direction the gripper has been moving
+starts at a random point above the table behind both rows (``START_X``/``START_Y``, where the arm is placed at
+reset by inverse kinematics, the gripper closed and at rest), so that neither the start state nor the direction the gripper has been moving
 tells where the target is, and the arm never hides a cube from the front camera.  The instruction names the
 target, so a policy needs language (which cube, hence which row: a first-order signal a small model picks up
 early) and vision (which of the four cells: across the image, where the front camera resolves it best, 13 cm
@@ -63,7 +63,11 @@ ZONE_RADIUS_M = 0.05  # success zone: horizontal distance of the gripper tip fro
 ZONE_HEIGHT_M = 0.03  # ... and height of the tip above the target's top face
 GAIN = 1.0 / 0.02  # expert: full action when 2 cm or more from the goal
 START_X, START_Y = (-0.15, 0.0), (-0.20, 0.20)  # random gripper start above the table, behind both rows
-START_STEPS = 20  # unrendered controller steps that bring the gripper to its start (to within 5 mm)
+START = "ik"  # the start is placed by inverse kinematics (was: 20 unrendered controller steps, a fifth of an episode)
+IK_TOLERANCE = 1e-7  # metres and radians: the start pose's largest error
+IK_ITERATIONS = 50  # damped least squares converges in 3-4 from robosuite's home pose
+# The closed fingers' joint positions: where 20 closing steps of the gripper left them (0.0007-0.0008 m in 6 resets).
+CLOSED_FINGERS = (0.0007, -0.0007)
 DESCENT_RADIUS_M = 0.06  # expert: starts descending this far (horizontally) from the target
 HOVER_M = 0.01  # expert: final height of the tip above the target's top face
 FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the cubes)
@@ -77,7 +81,7 @@ def task_layout() -> dict[str, Any]:
     demonstrations recorded under another layout (they would train a policy on scenes it is not evaluated on).
     """
     layout = {"camera": CAMERA_POSE, "row_x": ROW_X, "cell_y": CELL_Y, "jitter_m": JITTER_M, "cube_half_m": CUBE_HALF_M,
-              "start_x": START_X, "start_y": START_Y, "start_steps": START_STEPS, "zone_radius_m": ZONE_RADIUS_M,
+              "start_x": START_X, "start_y": START_Y, "start": START, "zone_radius_m": ZONE_RADIUS_M,
               "zone_height_m": ZONE_HEIGHT_M, "floor_m": FLOOR_M, "gain": GAIN, "descent_radius_m": DESCENT_RADIUS_M,
               "hover_m": HOVER_M}
     return json.loads(json.dumps(layout))  # tuples as lists: equal to what a JSON file reads back
@@ -314,21 +318,48 @@ class DemoEnv(SimEnv):
         if start_offset is not None:
             self._travel_z += float(start_offset[2])
         if self.random_start:
-            self._move_to_start(np.random.default_rng((seed, 1)), start_offset)
+            self._place_at_start(np.random.default_rng((seed, 1)), start_offset)
         return self.observation() if render else None
 
-    def _move_to_start(self, rng: np.random.Generator, offset: np.ndarray | None = None) -> None:
-        """Drives the gripper (unrendered) to a random point at the start height, so that neither the start
-        state nor the direction the gripper has been moving tells where the target is: only vision does
-        (``offset``: the robot_init shift's move of that point)."""
+    def _place_at_start(self, rng: np.random.Generator, offset: np.ndarray | None = None) -> None:
+        """Places the gripper (unrendered) at a random point at the start height, so that neither the start state
+        nor the direction the gripper has been moving tells where the target is: only vision does (``offset``: the
+        robot_init shift's move of that point).
+
+        The arm's joints are solved for it by damped least squares from robosuite's (noised) home pose, keeping the
+        home orientation; the arm is at rest and the gripper closed, as the expert holds it.  Driving there with
+        the controller instead took 20 control steps, about a fifth of an episode's simulation.
+        """
+        import mujoco
+
         goal = np.array([rng.uniform(*START_X), rng.uniform(*START_Y), self._travel_z])
         if offset is not None:
             goal[:2] += offset[:2]
-        action = np.zeros(7)
-        action[6] = 1.0
-        for _ in range(START_STEPS):
-            action[:3] = np.clip((goal - self.eef_position()) * GAIN, -1.0, 1.0)
-            self._env.step(action)
+        robot = self._env.robots[0]
+        model, data = self.sim.model._model, self.sim.data._data
+        joints, dofs, site = (np.asarray(robot._ref_joint_pos_indexes), np.asarray(robot._ref_joint_vel_indexes),
+                              robot.eef_site_id)
+        home_R = data.site_xmat[site].reshape(3, 3).copy()
+        jac_pos, jac_rot = np.zeros((3, model.nv)), np.zeros((3, model.nv))
+        quat, rot_err = np.zeros(4), np.zeros(3)
+        for _ in range(IK_ITERATIONS):
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            mujoco.mju_mat2Quat(quat, (home_R @ data.site_xmat[site].reshape(3, 3).T).flatten())
+            mujoco.mju_quat2Vel(rot_err, quat, 1.0)
+            err = np.concatenate([goal - data.site_xpos[site], rot_err])
+            if np.abs(err).max() < IK_TOLERANCE:
+                break
+            mujoco.mj_jacSite(model, data, jac_pos, jac_rot, site)
+            jac = np.vstack([jac_pos[:, dofs], jac_rot[:, dofs]])
+            data.qpos[joints] += jac.T @ np.linalg.solve(jac @ jac.T + 1e-8 * np.eye(6), err)
+        else:
+            raise RuntimeError(f"demo start {goal.tolist()}: inverse kinematics left an error of {np.abs(err).max():.2e}")
+        data.qpos[robot._ref_gripper_joint_pos_indexes] = CLOSED_FINGERS
+        data.qvel[dofs] = 0.0
+        data.qvel[robot._ref_gripper_joint_vel_indexes] = 0.0
+        robot.gripper.current_action = np.array([-1.0, 1.0])  # the closing command's ramp, fully applied
+        self.sim.forward()
 
     def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation | None, bool]:
         if self.spoiled:  # the episode has failed: keep the last frame, skip the physics
