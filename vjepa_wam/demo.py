@@ -38,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 ENCODER, TEXT_ENCODER = "vjepa2_1_tiny_p16", "minilm_l6"  # as in configs/demo.yaml
 CLIP_OFFSETS, CHUNK = ("-4", "0", "4", "8", "12", "16"), "16"
-EPISODES = 360  # expert demonstrations: 180 scenes, each with both instructions
+EPISODES = 450  # expert demonstrations: 225 scenes, each with both instructions
 EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)
 SHIFT_EPISODES = 4  # demo_shift episodes per instruction and level: 24 per category, 24 unshifted
 

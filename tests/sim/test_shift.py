@@ -14,10 +14,11 @@ from vjepa_wam.sim import shift as shifts
 from vjepa_wam.sim.demo import EVAL_SEED_OFFSET, INSTRUCTIONS, TARGETS, DemoEnv
 from vjepa_wam.sim.demo_shift import DISTRACTOR_CLEARANCE_M
 
-# FINGERPRINT's frames and states as recorded (fixtures/demo_fingerprint.npz, 2026-12-23, MuJoCo 3.3.2, robosuite
-# 1.4.0, Mesa llvmpipe through EGL). Its frames hash to the value recorded before the shift suite existed
-# (sha256 e6b2911a...), so the unshifted task is the task as it was. They are compared with tolerances, not hashes:
-# two AMD EPYC machines gave the same frames bit for bit but float32 states that differ in their last bits.
+# FINGERPRINT's frames and states as recorded (fixtures/demo_fingerprint.npz, MuJoCo 3.3.2, robosuite 1.4.0, Mesa
+# llvmpipe through EGL), re-recorded on 2026-12-24 when the start became an inverse-kinematics placement and the arm
+# was drawn with its collision meshes (frames sha256 57b4a1db...; before, e6b2911a..., the task as it was before the
+# shift suite existed). They are compared with tolerances, not hashes: two AMD EPYC machines gave the same frames bit
+# for bit but float32 states that differ in their last bits.
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "demo_fingerprint.npz"
 STATE_ATOL = 1e-5  # float32 states of order 1 (m, rad, gripper qpos): a few ulps (1.2e-7) of drift, 1000x below 1 px
 PIXEL_MAX, PIXEL_FRACTION = 8, 0.01  # a last-bit move of a geom may flip edge pixels; more than 1% is a change

@@ -72,6 +72,12 @@ DESCENT_RADIUS_M = 0.06  # expert: starts descending this far (horizontally) fro
 HOVER_M = 0.01  # expert: final height of the tip above the target's top face
 FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the cubes)
 CUBE_HALF_M = 0.025  # both cubes 5 cm (the scene's red cube is 4 cm: fewer pixels in the far row)
+# The arm's links and its pedestal are drawn with their collision meshes (7k vertices) instead of their visual ones
+# (341k): llvmpipe's cost of a frame is in the vertices, so a 64 px frame costs 12 ms instead of 31 here. The gripper
+# keeps its visual meshes. Physics is unchanged (collision geoms collide as before; only their drawing group moves).
+ARM_MESHES = "collision"
+ARM_BODIES = ("robot0_link", "mount0_")
+ARM_RGBA = (0.5, 0.5, 0.5, 1.0)  # the visual meshes' grey
 
 
 def task_layout() -> dict[str, Any]:
@@ -83,7 +89,7 @@ def task_layout() -> dict[str, Any]:
     layout = {"camera": CAMERA_POSE, "row_x": ROW_X, "cell_y": CELL_Y, "jitter_m": JITTER_M, "cube_half_m": CUBE_HALF_M,
               "start_x": START_X, "start_y": START_Y, "start": START, "zone_radius_m": ZONE_RADIUS_M,
               "zone_height_m": ZONE_HEIGHT_M, "floor_m": FLOOR_M, "gain": GAIN, "descent_radius_m": DESCENT_RADIUS_M,
-              "hover_m": HOVER_M}
+              "hover_m": HOVER_M, "arm_meshes": ARM_MESHES}
     return json.loads(json.dumps(layout))  # tuples as lists: equal to what a JSON file reads back
 
 
@@ -150,6 +156,7 @@ class DemoEnv(SimEnv):
         random_start: start the gripper at a random point above the table (False: robosuite's home pose).
         floor: a workspace floor ``FLOOR_M`` above the table (z actions that would go below are raised).
         cull: skip drawing geoms wholly outside the camera's view (identical frames, about 12% cheaper here).
+            The arm and its pedestal are always drawn with their collision meshes (``ARM_MESHES``).
         shift: a distribution shift (``vjepa_wam.sim.shift.Shift.to_dict()``: category, level, seed) drawn anew for
             each episode from its seed (``vjepa_wam.sim.demo_shift``); None: the task as trained.
         distractors: extra boxes in the scene, resting off the table unless moved (``editor``, the pretraining
@@ -175,6 +182,7 @@ class DemoEnv(SimEnv):
         self.cull = cull
         geomgroup = np.asarray(self.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
         self._drawn_groups, self._hidden_group = geomgroup, int(np.flatnonzero(~geomgroup)[0])
+        self._draw_arm_with_collision_meshes()
         self.target = TARGETS[0]
         self.instruction = INSTRUCTIONS[self.target]
         self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
@@ -183,6 +191,20 @@ class DemoEnv(SimEnv):
         self.editor = SceneEditor(self, {c: self._cube(c) for c in TARGETS}, TABLE_TOP_Z) if edited else None
         self._shifter = DemoShifter(self.editor, self.shift) if self.editor is not None else None
         self._frame = 0  # env steps since reset (the noise shift draws each frame's noise from it)
+
+    def _draw_arm_with_collision_meshes(self) -> None:
+        """The arm and pedestal drawn by their collision geoms (``ARM_MESHES``): visual geoms hidden, collision geoms
+        moved into a drawn group and coloured like the visual ones."""
+        import mujoco
+
+        model = self.sim.model._model
+        bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in model.geom_bodyid]
+        arm = np.array([b.startswith(ARM_BODIES) for b in bodies])
+        drawn = self._drawn_groups[np.clip(model.geom_group, 0, len(self._drawn_groups) - 1)]
+        collision = arm & ((model.geom_contype | model.geom_conaffinity) > 0) & ~drawn
+        model.geom_group[arm & drawn] = self._hidden_group
+        model.geom_group[collision] = int(np.flatnonzero(self._drawn_groups)[0])
+        model.geom_rgba[collision] = ARM_RGBA
 
     # -- privileged state (expert, success) ------------------------------------------------------------
     @property
