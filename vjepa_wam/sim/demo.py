@@ -182,7 +182,8 @@ class DemoEnv(SimEnv):
         self.cull = cull
         geomgroup = np.asarray(self.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
         self._drawn_groups, self._hidden_group = geomgroup, int(np.flatnonzero(~geomgroup)[0])
-        self._draw_arm_with_collision_meshes()
+        self._arm_look = self._arm_looks()
+        self.draw_arm()
         self.target = TARGETS[0]
         self.instruction = INSTRUCTIONS[self.target]
         self.spoiled = False  # the gripper reached elsewhere before reaching the target's zone
@@ -192,19 +193,32 @@ class DemoEnv(SimEnv):
         self._shifter = DemoShifter(self.editor, self.shift) if self.editor is not None else None
         self._frame = 0  # env steps since reset (the noise shift draws each frame's noise from it)
 
-    def _draw_arm_with_collision_meshes(self) -> None:
-        """The arm and pedestal drawn by their collision geoms (``ARM_MESHES``): visual geoms hidden, collision geoms
-        moved into a drawn group and coloured like the visual ones."""
+    def _arm_looks(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The arm's and pedestal's geoms (indices) with their drawing groups and colours for each ``ARM_MESHES``
+        value: ``"visual"`` as robosuite builds them, ``"collision"`` with the visual geoms hidden and the collision
+        geoms moved into a drawn group, coloured like the visual ones."""
         import mujoco
 
         model = self.sim.model._model
         bodies = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in model.geom_bodyid]
-        arm = np.array([b.startswith(ARM_BODIES) for b in bodies])
         drawn = self._drawn_groups[np.clip(model.geom_group, 0, len(self._drawn_groups) - 1)]
-        collision = arm & ((model.geom_contype | model.geom_conaffinity) > 0) & ~drawn
-        model.geom_group[arm & drawn] = self._hidden_group
-        model.geom_group[collision] = int(np.flatnonzero(self._drawn_groups)[0])
-        model.geom_rgba[collision] = ARM_RGBA
+        arm = np.array([b.startswith(ARM_BODIES) for b in bodies])
+        visual = np.flatnonzero(arm & drawn)
+        collision = np.flatnonzero(arm & ((model.geom_contype | model.geom_conaffinity) > 0) & ~drawn)
+        index = np.concatenate([visual, collision])
+        groups, rgba = model.geom_group[index].copy(), model.geom_rgba[index].copy()
+        swapped_groups, swapped_rgba = groups.copy(), rgba.copy()
+        swapped_groups[: len(visual)] = self._hidden_group
+        swapped_groups[len(visual):] = int(np.flatnonzero(self._drawn_groups)[0])
+        swapped_rgba[len(visual):] = ARM_RGBA
+        return {"visual": (index, groups, rgba), "collision": (index, swapped_groups, swapped_rgba)}
+
+    def draw_arm(self, meshes: str = ARM_MESHES) -> None:
+        """Draws the arm and its pedestal with their ``"collision"`` meshes (the task's frames, ``ARM_MESHES``) or
+        their ``"visual"`` ones (robosuite's look: ``make bench-render`` compares the two)."""
+        index, groups, rgba = self._arm_look[meshes]
+        model = self.sim.model._model
+        model.geom_group[index], model.geom_rgba[index] = groups, rgba
 
     # -- privileged state (expert, success) ------------------------------------------------------------
     @property
