@@ -18,17 +18,6 @@ import pytest
 from tests.test_imports import PACKAGES, find_cycle, import_graph, layer_violations
 
 LIBRARY = "vjepa_wam"
-#: module edges that close the one folder cycle left (control <-> serve): the robot-side loop imports the serve
-#: protocol's step key and the light client, while the protocol and client import control/config.py's action
-#: prefix.  They go with the policy request / observation type being made one; then this set is emptied and the
-#: strict xfail below turns into a failure that says so.
-KNOWN_CYCLE_EDGES = {
-    ("vjepa_wam.control.robot", "vjepa_wam.serve"),
-    ("vjepa_wam.control.robot", "vjepa_wam.serve.client"),
-    ("vjepa_wam.control.robot", "vjepa_wam.serve.protocol"),
-}
-
-
 def folder_of(module: str) -> str:
     """The folder node of a library module (``vjepa_wam.sim.demo`` -> ``vjepa_wam.sim``; root modules: themselves)."""
     return ".".join(module.split(".")[:2])
@@ -50,19 +39,6 @@ def folder_graph(graph: dict[str, set[str]]) -> dict[str, set[str]]:
     return folders
 
 
-def _without_known(graph: dict[str, set[str]]) -> dict[str, set[str]]:
-    return {m: {t for t in ts if (m, t) not in KNOWN_CYCLE_EDGES} for m, ts in graph.items()}
-
-
-def test_the_library_folders_have_no_cycle_but_the_known_one():
-    graph = import_graph()
-    stale = sorted(e for e in KNOWN_CYCLE_EDGES if e[1] not in graph.get(e[0], ()))
-    assert not stale, f"KNOWN_CYCLE_EDGES lists edges that no longer exist, remove them: {stale}"
-    cycle = find_cycle(folder_graph(_without_known(graph)))
-    assert cycle is None, "folder cycle in vjepa_wam/: " + " -> ".join(cycle)
-
-
-@pytest.mark.xfail(strict=True, reason="control <-> serve (KNOWN_CYCLE_EDGES) is still a folder cycle")
 def test_the_library_folders_have_no_cycle():
     cycle = find_cycle(folder_graph(import_graph()))
     assert cycle is None, "folder cycle in vjepa_wam/: " + " -> ".join(cycle)

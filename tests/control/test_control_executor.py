@@ -11,7 +11,7 @@ import pytest
 from tests.sim.fake_envs import CountingEnv
 from vjepa_wam.control import ChunkExecutor, ControlConfig, TemporalEnsemble, action_jerk
 from vjepa_wam.control.config import PREFIX_KEY
-from vjepa_wam.control.robot import RobotLoop
+from vjepa_wam.serve.robot import RobotLoop
 from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.sim.base import EpisodeSpec, run_episode
 
@@ -171,5 +171,5 @@ def test_control_layer_imports_no_torch_for_simulator_workers():
     import subprocess
     import sys
 
-    code = "import sys, vjepa_wam.control, vjepa_wam.control.robot, vjepa_wam.sim.worker; print('torch' in sys.modules)"
+    code = "import sys, vjepa_wam.control, vjepa_wam.serve.robot, vjepa_wam.sim.worker; print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout == "False\n"

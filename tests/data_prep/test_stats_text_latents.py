@@ -15,6 +15,7 @@ from data_prep.shards import write_dataset
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.samples import SampleSpec
 from vjepa_wam.data.shards import iter_episodes, iter_records
+from vjepa_wam.models.config import WAMConfig
 from vjepa_wam.text import build_text_encoder
 
 
@@ -145,9 +146,7 @@ def test_lerobot_v30_end_to_end_to_batches_in_both_modes(tmp_path):
     )
     kwargs = {
         "root": root,
-        "encoder": "vjepa2_1_tiny",
-        "text_encoder": "tiny_text",
-        "chunk": 4,
+        "wam": WAMConfig(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=4),
         "decision_stride": 2,
         "batch_size": 3,
         "num_workers": 0,

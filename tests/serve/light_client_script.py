@@ -12,7 +12,7 @@ import sys
 import numpy as np
 
 from vjepa_wam.control.config import ControlConfig
-from vjepa_wam.control.robot import RobotLoop
+from vjepa_wam.serve.robot import RobotLoop
 from vjepa_wam.policy.request import PolicyRequest
 from vjepa_wam.serve.client import PolicyClient, ServerError, with_step
 

@@ -5,8 +5,9 @@
 * :mod:`vjepa_wam.control.executor`: :class:`ChunkExecutor`, one episode step by step (shared by
   ``vjepa_wam.sim.base.run_episode`` and the robot-side loop);
 * :mod:`vjepa_wam.control.filters`: :class:`TemporalEnsemble` and :class:`OneEuroFilter`;
-* :mod:`vjepa_wam.control.rtc`: real-time chunking, guided flow sampling (torch; imported on use);
-* :mod:`vjepa_wam.control.robot`: :class:`RobotLoop`, the robot-side loop over a policy server.
+* :mod:`vjepa_wam.control.rtc`: real-time chunking, guided flow sampling (torch; imported on use).
+
+The robot-side loop over a policy server (:class:`vjepa_wam.serve.robot.RobotLoop`) runs the same executor.
 
 Importing this package imports neither torch nor a simulator (simulator workers import it).
 """

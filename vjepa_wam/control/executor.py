@@ -2,7 +2,7 @@
 
 :class:`ChunkExecutor` is one episode's state, shared by the simulated rollouts (``vjepa_wam.sim.base.run_episode``,
 where a delay of d steps is simulated exactly) and the robot-side loop over a policy server
-(``vjepa_wam.control.robot.RobotLoop``, where the delay is real).  Step t is the control step whose observation
+(``vjepa_wam.serve.robot.RobotLoop``, where the delay is real).  Step t is the control step whose observation
 is the one after t executed actions.
 
 * A request goes out at steps 0, s, 2s, ... with s = max(exec_steps, delay): one request is in flight at a time.

@@ -2,7 +2,7 @@
 
 Every caller builds this type: a simulator episode (``vjepa_wam.sim.base.run_episode``), the rollout worker's pipe
 (``vjepa_wam.sim.worker``), the in-process evaluation, the websocket server and clients (``vjepa_wam.serve``) and
-the robot-side loop (``vjepa_wam.control.robot``).  Its wire form is openpi's observation dict (msgpack-numpy
+the robot-side loop (``vjepa_wam.serve.robot``).  Its wire form is openpi's observation dict (msgpack-numpy
 compatible with openpi-client 0.1.2) and :class:`WireKeys` is the one table from a field to its key: the
 instruction travels as ``prompt`` (what openpi clients send), the first view as ``observation/image``, the second as
 ``observation/wrist_image``, a view's past frame as ``<image key>_past``; the control keys are :data:`STEP_KEY`,

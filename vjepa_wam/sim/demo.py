@@ -1,15 +1,15 @@
 """The demo task of the embedded default: "reach the red cube" / "reach the green cube" on a CPU.
 
-A Panda on a table (robosuite 1.4's ``Stack`` scene, its 4 cm red cube resized to the green one's 5 cm).  Each
-cube has its own row across the table (``ROW_X``: the red one farther from the camera, the green one nearer)
-and lies in one of four cells along it (``CELL_Y``: 13 cm apart, +/-1 cm jitter, random yaw).  The gripper
-starts at a random point above the table behind both rows (``START_X``/``START_Y``, where the arm is placed at
-reset by inverse kinematics, the gripper closed and at rest), so that neither the start state nor the direction the gripper has been moving
-tells where the target is, and the arm never hides a cube from the front camera.  The instruction names the
-target, so a policy needs language (which cube, hence which row: a first-order signal a small model picks up
-early) and vision (which of the four cells: across the image, where the front camera resolves it best, 13 cm
-is about 13 px of the 64 px view).  Seeds ``2k`` and ``2k + 1`` share one scene with the two targets: the same
-picture asks for two different motions.
+A Panda on a table (robosuite 1.4's ``Stack`` scene, its 4 cm red cube resized to the green one's 5 cm). Each cube
+has its own row across the table (``ROW_X``: the red one farther from the camera, the green one nearer) and lies in
+one of four cells along it (``CELL_Y``: 13 cm apart, +/-1 cm jitter, random yaw). The gripper starts at a random
+point above the table behind both rows (``START_X``/``START_Y``, where the arm is placed at reset by inverse
+kinematics, the gripper closed and at rest), so that neither the start state nor the direction the gripper has been
+moving tells where the target is, and the arm never hides a cube from the front camera. The instruction names the
+target, so a policy needs language (which cube, hence which row: a first-order signal a small model picks up early)
+and vision (which of the four cells: across the image, where the front camera resolves it best, 13 cm is about 13 px
+of the 64 px view). Seeds ``2k`` and ``2k + 1`` share one scene with the two targets: the same picture asks for two
+different motions.
 
 Success, read from the simulator: the gripper's tip enters the target's zone (within ``ZONE_RADIUS_M`` of
 its centre horizontally, at most ``ZONE_HEIGHT_M`` above its top face) before it has reached anywhere else.
@@ -390,7 +390,8 @@ class DemoEnv(SimEnv):
             jac = np.vstack([jac_pos[:, dofs], jac_rot[:, dofs]])
             data.qpos[joints] += jac.T @ np.linalg.solve(jac @ jac.T + 1e-8 * np.eye(6), err)
         else:
-            raise RuntimeError(f"demo start {goal.tolist()}: inverse kinematics left an error of {np.abs(err).max():.2e}")
+            raise RuntimeError(f"demo start {goal.tolist()}: inverse kinematics left an error of "
+                               f"{np.abs(err).max():.2e}")
         data.qpos[robot._ref_gripper_joint_pos_indexes] = CLOSED_FINGERS
         data.qvel[dofs] = 0.0
         data.qvel[robot._ref_gripper_joint_vel_indexes] = 0.0
