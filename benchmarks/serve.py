@@ -220,7 +220,7 @@ def main(argv: list[str] | None = None) -> Path:
         "command": "python benchmarks/serve.py " + " ".join(argv if argv is not None else sys.argv[1:]),
         "policy": args.policy if args.policy != "checkpoint" else args.ckpt_path, "device": args.device,
         "dtype": args.dtype, "threads": args.threads, "views": policy.views, "image_size": policy.image_size,
-        "euler_steps": policy.core.options.steps, "machine": machine(), "load_average_at_start": load,
+        "euler_steps": policy.core.euler_steps, "machine": machine(), "load_average_at_start": load,
         "round_trip": {**rt, "target_overhead_fraction": 0.10,
                        "target_met": rt["overhead_fraction_of_in_process_p50"] <= 0.10},
         "throughput": {

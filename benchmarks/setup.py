@@ -32,6 +32,7 @@ class LatencyConfig:
         text_tokens: prompt tokens (all valid: the prompt cache pads to the longest in a batch of 1).
         predictor: PredictorConfig overrides.
         expert: ActionExpertConfig overrides.
+        euler_steps: Euler steps of the sampler (the paper's 10).
     """
 
     name: str
@@ -46,6 +47,7 @@ class LatencyConfig:
     text_tokens: int = 20
     predictor: dict = field(default_factory=dict)
     expert: dict = field(default_factory=dict)
+    euler_steps: int = 10
 
 
 # Paper Table 6 setting (deployment profile): three 256 px views (head + two wrists), V-JEPA 2.1 ViT-L (16x16
@@ -85,11 +87,12 @@ class Setup:
     def reference_call(self) -> Callable[[], torch.Tensor]:
         noise = self.noise_BKA.to(self.text_BLE.dtype)  # the reference Euler loop runs in the model dtype
         return lambda: reference_decision(
-            self.model, self.encoder, self.pixels_XCTHW, self.text_BLE, self.text_mask_BL, self.state_BS, noise
+            self.model, self.encoder, self.pixels_XCTHW, self.text_BLE, self.text_mask_BL, self.state_BS, noise,
+            steps=self.config.euler_steps,
         )
 
     def fast_call(self, options: InferenceOptions) -> tuple[Callable[[], torch.Tensor], FastPolicyCore]:
-        core = FastPolicyCore(self.model, self.encoder, options)
+        core = FastPolicyCore(self.model, self.encoder, options, euler_steps=self.config.euler_steps)
         core.set_prompt(self.text_BLE, self.text_mask_BL)
         return (lambda: core(self.pixels_XCTHW, self.state_BS, self.noise_BKA)), core
 

@@ -8,7 +8,7 @@ trainer:
   accelerator: cpu
   devices: 1
   precision: 32-true
-  max_steps: 2200
+  max_steps: 2800
   gradient_clip_val: 1.0
   log_every_n_steps: 25
   enable_progress_bar: false

@@ -28,6 +28,7 @@ import numpy as np
 from data_prep.cli import main as prep
 from data_prep.libero_hdf5 import LiberoHDF5Source
 from data_prep.shards import write_dataset
+from vjepa_wam.models.config import WAMConfig
 from data_prep.testing import (
     LeRobotSpec,
     flip_bit,
@@ -227,7 +228,7 @@ class Cases:
 
         root = prepare_tiny_libero(self.tmp / "tiny", n_files=2, n_demos=1, T=12, image_size=32, stride=4, chunk=4)
         flip_bit(next(root.glob("latents/*/shards/latents-000001.tar")), 0.6)
-        kwargs = {"root": str(root), "encoder": "vjepa2_1_tiny", "text_encoder": "tiny_text", "chunk": 4,
+        kwargs = {"root": str(root), "wam": WAMConfig(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=4),
                   "decision_stride": 4, "batch_size": 2, "num_workers": 0}
         strict = raised(lambda: list(JointDataModule(**kwargs).train_dataloader()))
         skipped = raised(lambda: list(JointDataModule(**kwargs, skip_corrupt_shards=True).train_dataloader()))

@@ -15,7 +15,7 @@ instead (``make demo-shift``): the unshifted episodes and the same scenes under 
 distribution shift at three levels (``vjepa_wam.sim.shift``; 4 episodes per instruction and level by default), written
 to ``eval_shift.json`` with a ``shift`` table (per category and level, pooled, next to the unshifted rate).
 
-    python -m experiments.demo [--blind] [--shift] [--episodes 450] [--max-steps 2200] [--eval-episodes 12]
+    python -m experiments.demo [--blind] [--shift] [--episodes 450] [--max-steps 2800] [--eval-episodes 12]
 """
 
 from __future__ import annotations

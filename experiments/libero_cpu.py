@@ -46,7 +46,7 @@ IMAGE_SIZE = 64
 
 def _protocol_values() -> dict[str, Any]:
     base = yaml.safe_load(CONFIGS[0].read_text())["data"]["init_args"]
-    model = yaml.safe_load(CONFIGS[0].read_text())["model"]["init_args"]
+    model = yaml.safe_load(CONFIGS[0].read_text())["model"]["init_args"]["wam"]
     return {"clip_offsets": [str(o) for o in base["clip_offsets"]], "chunk": str(model["chunk"])}
 
 

@@ -24,7 +24,7 @@ CKPT_KEY = "vjepa_wam"  # the entry the training stages write (``vjepa_wam.modul
 ZIP_MAGIC = b"PK\x03\x04"
 
 
-def _allowed_globals() -> list:
+def allowed_globals() -> list:
     """Classes a checkpoint's hyper-parameters may hold when a stage module was built in Python."""
     from vjepa_wam.control.config import ControlConfig, OneEuroConfig
     from vjepa_wam.models.action_expert import ActionExpertConfig
@@ -33,6 +33,17 @@ def _allowed_globals() -> list:
 
     return [WAMConfig, PredictorConfig, ActionExpertConfig, ControlConfig, OneEuroConfig, pathlib.PosixPath,
             pathlib.WindowsPath]
+
+
+def allow_config_classes() -> None:
+    """Allows :func:`allowed_globals` for every ``weights_only`` read in this process (ours and Lightning's).
+
+    Process-wide on purpose: ``torch.serialization.safe_globals`` as a context removes its classes on exit, even
+    ones another caller had allowed before, which made a later Lightning read of the same checkpoint fail.
+    """
+    import torch
+
+    torch.serialization.add_safe_globals(allowed_globals())
 
 
 def _not_an_archive(path: Path, head: bytes) -> str:
@@ -68,8 +79,8 @@ def read_checkpoint(path: str | Path, field: str = "--ckpt_path") -> dict[str, A
         raise DataError(f"{field} {path}: truncated ({path.stat().st_size} bytes, the archive's directory at its end "
                         "is missing): copy it again, or use an earlier checkpoint")
     try:
-        with torch.serialization.safe_globals(_allowed_globals()):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        allow_config_classes()
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
         found = re.search(r"GLOBAL ([\w.]+)", str(err))
         what = f"{found.group(1)} objects" if found else str(err).splitlines()[0]

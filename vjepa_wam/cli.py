@@ -273,6 +273,9 @@ def _make_cli_class():
 
             model_cls = import_object(self.config[sub].model.class_path)
             if _checkpoint_stage(ckpt) == getattr(model_cls, "stage", None):
+                from vjepa_wam.checkpoint_file import allow_config_classes
+
+                allow_config_classes()  # Lightning reads it with weights_only
                 super()._parse_ckpt_path()
 
         def before_fit(self) -> None:

@@ -69,7 +69,7 @@ def test_a_model_chunk_longer_than_the_cached_one_names_the_field(refused, tiny_
 def test_a_model_only_encoder_swap_is_followed_by_the_data(run_fit, root, tmp_path):
     run = run_fit(JOINT, root, tmp_path / "runs", "--model.init_args.wam.encoder", "vjepa2_tiny",
                   "--trainer.max_steps", "1")
-    assert run.datamodule.encoder == "vjepa2_tiny" and run.model.hparams.encoder == "vjepa2_tiny"
+    assert run.datamodule.wam.encoder == "vjepa2_tiny" and run.model.wam.encoder == "vjepa2_tiny"
     assert run.datamodule.latent_directory().name.startswith("vjepa2_tiny-")  # its own cache, built on first use
     saved = torch.load(run.trainer.checkpoint_callback.last_model_path, map_location="cpu", weights_only=False)
     assert saved["vjepa_wam"]["encoder"]["name"] == "vjepa2_tiny"

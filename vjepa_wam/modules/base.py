@@ -30,6 +30,7 @@ from lightning.pytorch.cli import OptimizerCallable
 
 from vjepa_wam import constants as K
 from vjepa_wam.models.config import WAMConfig, as_wam_config
+from vjepa_wam.checkpoint_file import allow_config_classes
 from vjepa_wam.settings import SEED, Free, Nested, Range, check_settings
 
 CKPT_KEY = "vjepa_wam"
@@ -56,6 +57,10 @@ def warmup_cosine(step: int, total: int, warmup_fraction: float) -> float:
     progress = min(1.0, (step - warmup) / max(1, total - warmup))
     return 0.5 * (1.0 + math.cos(math.pi * progress))
 
+
+# Lightning reads checkpoints with ``weights_only``: the config classes a stage module's hyper-parameters hold are the
+# project's own dataclasses (``vjepa_wam.checkpoint_file.allowed_globals``), allowed for every such read.
+allow_config_classes()
 
 class StageModule(L.LightningModule):
     """Base of :class:`PredictorPretraining` and :class:`WorldActionTraining`.
