@@ -20,7 +20,7 @@ trainer:
     init_args: {save_dir: results/libero_cpu/runs, name: libero_cpu, default_hp_metric: false}
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args: {save_last: true, save_top_k: 0}
+      init_args: {save_last: true, save_top_k: 0, every_n_train_steps: 250}  # resumable every 250 steps
     - class_path: lightning.pytorch.callbacks.LearningRateMonitor
       init_args: {logging_interval: step}
     - class_path: vjepa_wam.callbacks.TrainingTelemetry
