@@ -10,7 +10,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import importlib.util  # noqa: E402
+import subprocess  # noqa: E402
+from pathlib import Path  # noqa: E402
 
+import pytest  # noqa: E402
 import torch  # noqa: E402
 
 # Mesa's llvmpipe (every MuJoCo GL context here) and triton's libtriton (imported by torch._dynamo, e.g. through
@@ -23,3 +26,18 @@ if importlib.util.find_spec("triton") is not None:
 # One intra-op thread: tiny models gain nothing from two, and simulator workers / DDP ranks run beside the tests
 # (two OpenMP threads on a busy 2-core machine make a tiny step ~20-70x slower).
 torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def client_python(request) -> Path:
+    """openpi-client 0.1.2's numpy < 2 environment, built by ``make client-venv`` (kept in pytest's cache)."""
+    venv = request.config.cache.mkdir("client_venv_openpi_0_1_2")
+    python = venv / "bin" / "python"
+    if python.exists() and subprocess.run([python, "-c", "import openpi_client, msgpack, websockets"]).returncode == 0:
+        return python
+    repo = Path(__file__).resolve().parents[1]
+    build = subprocess.run(["make", "-C", str(repo), "client-venv", f"CLIENT_VENV={venv}"], capture_output=True,
+                           text=True)
+    if build.returncode != 0:
+        pytest.fail(f"`make client-venv` failed (it needs `python3 -m venv` and PyPI): {build.stderr[-2000:]}")
+    return python

@@ -21,20 +21,6 @@ REPO = Path(__file__).resolve().parents[2]
 SCRIPT = Path(__file__).with_name("light_client_script.py")
 
 
-@pytest.fixture(scope="session")
-def client_python(request) -> Path:
-    """openpi-client 0.1.2's numpy < 2 environment, built by ``make client-venv`` (kept in pytest's cache)."""
-    venv = request.config.cache.mkdir("client_venv_openpi_0_1_2")
-    python = venv / "bin" / "python"
-    if python.exists() and subprocess.run([python, "-c", "import openpi_client, msgpack, websockets"]).returncode == 0:
-        return python
-    build = subprocess.run(["make", "-C", str(REPO), "client-venv", f"CLIENT_VENV={venv}"], capture_output=True,
-                           text=True)
-    if build.returncode != 0:
-        pytest.fail(f"`make client-venv` failed (it needs `python3 -m venv` and PyPI): {build.stderr[-2000:]}")
-    return python
-
-
 def test_a_copied_export_serves_the_light_client_with_the_run_deleted(tmp_path, client_python, serving):
     from data_prep.testing import write_encoder_weights
     from tests.serve.conftest import write_checkpoint

@@ -125,9 +125,10 @@ def _pick(queue: deque[EpisodeSpec], env_key: str) -> EpisodeSpec:
     return queue.popleft()
 
 
-def _record(episode: EpisodeSpec, success: bool, steps: int, seconds: float, reason: str,
-            instruction: str = "", infra_failures: Sequence[str] = (), lost: bool = False,
-            jerk: float | None = None) -> dict[str, Any]:
+def episode_record(episode: EpisodeSpec, success: bool, steps: int, seconds: float, reason: str,
+                   instruction: str = "", infra_failures: Sequence[str] = (), lost: bool = False,
+                   jerk: float | None = None) -> dict[str, Any]:
+    """The results JSONL's record of one episode (``vjepa_wam.sim.results.RESULT_KEYS``)."""
     return {"episode_id": episode.episode_id, "suite": episode.suite, "task": episode.task,
             "category": episode.category, "seed": episode.seed, "init_state": episode.init_state,
             "instruction": instruction, "success": bool(success), "steps": int(steps), "seconds": round(seconds, 3),
@@ -226,8 +227,8 @@ class _Evaluation:
                lost: bool = False, jerk: float | None = None) -> None:
         assert slot.episode is not None
         failures = self.infra_failures.pop(slot.episode.episode_id, [])
-        append_result(self.out, _record(slot.episode, success, steps, time.monotonic() - slot.started, reason,
-                                        instruction, failures, lost, jerk))
+        append_result(self.out, episode_record(slot.episode, success, steps, time.monotonic() - slot.started,
+                                               reason, instruction, failures, lost, jerk))
         slot.episode = None
 
     def handle(self, slot: _Slot, message: dict[str, Any], requests: list[tuple[_Slot, PolicyRequest]]) -> None:
