@@ -9,6 +9,8 @@ Stages, each skipped when its output exists (kill it at any point and run it aga
 3. ``policy``: ``vjepa-wam fit --config configs/libero.yaml --config configs/libero_cpu.yaml`` then
    ``vjepa-wam validate``: the in-process evaluation through ``RolloutEvaluation`` on the tasks' fixed init
    states (an interrupted validate resumes from its ``episodes.jsonl``);
+   ``served``: the same checkpoint behind ``vjepa-wam serve``, driven on the same episodes by openpi's LIBERO client
+   loop (``python -m experiments.libero_client``, one subprocess per task, ``served/task<NN>.jsonl``, resumable);
 4. controls (``--controls``): ``blind`` (the same recipe trained and evaluated with every visual latent zeroed),
    ``swap`` (the policy sent the prompt of another task), ``expert_init`` (the expert's own success on the same
    init states).
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -120,6 +123,51 @@ class Pipeline:
                    *self.rollout_args([task]), self.env_kwargs(prompt), "--ckpt_path", str(ckpt)]
             run(cmd, [])
 
+    def served_file(self, task: int) -> Path:
+        return self.out / "served" / f"task{task:02d}.jsonl"
+
+    def served_records(self, task: int) -> list[dict]:
+        from vjepa_wam.sim.results import latest_records, read_results
+
+        return [dict(r) for r in latest_records(read_results(self.served_file(task)))]
+
+    def served(self) -> None:
+        """The policy's checkpoint behind ``vjepa-wam serve`` (the in-process evaluation's noise seed), the client
+        loop run per task in a subprocess; the server is stopped when they end, also on an error."""
+        from vjepa_wam.serve.process import serve_subprocess
+
+        a = self.args
+        todo = [t for t in a.tasks if len(self.served_records(t)) < a.episodes]
+        if not todo:
+            return
+        ckpt = _last_checkpoint(self.out / "policy" / "runs")
+        if ckpt is None:
+            raise FileNotFoundError(f"no policy checkpoint under {self.out / 'policy' / 'runs'}: run the policy stage")
+        serve = ["--ckpt_path", str(ckpt), *[x for c in CONFIGS for x in ("--config", str(c))],
+                 "--noise-seed", str(self.noise_seed())]
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
+        with serve_subprocess(serve, self.out / "served" / "server.log", timeout_s=1800, env=env, cwd=REPO) as port:
+            for task in todo:
+                cmd = [sys.executable, "-m", "experiments.libero_client", "--port", str(port), "--suite", SUITE,
+                       "--task", str(task), "--episodes", str(a.episodes), "--out", str(self.served_file(task)),
+                       "--image-size", str(a.image_size)]
+                run(cmd + (["--max-steps", str(a.eval_max_steps)] if a.eval_max_steps else []), [])
+
+    def noise_seed(self) -> int:
+        """The flow-noise seed of the in-process evaluation (``RolloutEvaluation.noise_seed`` in the config its
+        validate run saved), so that the server draws each episode's noise as it did."""
+        results = self.results_file("policy")
+        config = results.parents[2] / "config.yaml" if results is not None else None
+        if config is None or not config.is_file():
+            raise FileNotFoundError(f"no in-process evaluation config under {self.out / 'policy' / 'runs'} "
+                                    "(*/version_*/config.yaml beside rollouts/): run the policy stage")
+        callbacks = yaml.safe_load(config.read_text())["trainer"]["callbacks"]
+        (rollout,) = [c["init_args"] for c in callbacks if c["class_path"].endswith(".RolloutEvaluation")]
+        if rollout.get("noise_seed") is None:
+            raise ValueError(f"{config}: the in-process evaluation drew its flow noise from torch's global "
+                             "generator (RolloutEvaluation noise_seed: null); a served run cannot draw the same")
+        return int(rollout["noise_seed"])
+
     def expert_init(self) -> None:
         from data_prep.libero_expert import expert_on_init_states
 
@@ -146,12 +194,24 @@ class Pipeline:
         return {"succeeded": sum(outcomes), "expert_success": sum(outcomes) / len(outcomes) if outcomes else None,
                 "in_progress": True}
 
+    def results_file(self, name: str) -> Path | None:
+        """The newest ``episodes.jsonl`` of the in-process evaluations of stage ``name``."""
+        found = sorted((self.out / name / "runs").glob("*/version_*/rollouts/*/episodes.jsonl"),
+                       key=lambda p: p.stat().st_mtime)
+        return found[-1] if found else None
+
     def records(self, name: str) -> list[dict]:
         from vjepa_wam.sim.evaluate import read_results
 
-        found = sorted((self.out / name / "runs").glob("*/version_*/rollouts/*/episodes.jsonl"),
-                       key=lambda p: p.stat().st_mtime)
-        return read_results(found[-1]) if found else []
+        found = self.results_file(name)
+        return read_results(found) if found else []
+
+    def served_differs(self, task: int) -> list[int] | None:
+        """Init states whose served outcome differs from the in-process one (of those both runs hold)."""
+        key = f"task{task:02d}"
+        policy = {r["init_state"]: bool(r["success"]) for r in self.records("policy") if r.get("task") == key}
+        served = {r["init_state"]: bool(r["success"]) for r in self.served_records(task)}
+        return sorted(i for i in policy.keys() & served.keys() if policy[i] != served[i]) if served else None
 
     def write_results(self) -> dict:
         from experiments.shift_sweep import cell_summary
@@ -163,8 +223,9 @@ class Pipeline:
         made = {t["task_id"]: t for t in expert["tasks"]}
         by_id = {t.task_id: (name, t.language) for name, t in benchmark_tasks().items() if t.suite == SUITE}
 
-        def rate(name: str, task: int) -> dict | None:
-            flags = [bool(r["success"]) for r in self.records(name) if r.get("task") == f"task{task:02d}"]
+        def rate(name: str, task: int, records: list[dict] | None = None) -> dict | None:
+            records = self.records(name) if records is None else records
+            flags = [bool(r["success"]) for r in records if r.get("task") == f"task{task:02d}"]
             if not flags:
                 return None
             cell = cell_summary([flags], rng)
@@ -177,6 +238,7 @@ class Pipeline:
             if task not in made:  # the expert is still at work: what its finished attempts say so far
                 made[task] = self.expert_progress(name)
             policy, blind, swap = rate("policy", task), rate("blind", task), rate(f"swap_{task}", task)
+            served = rate("served", task, self.served_records(task))
             init = self.out / f"expert_init_{task}.json"
             rows.append({
                 "task": name, "task_id": task, "language": language,
@@ -189,6 +251,8 @@ class Pipeline:
                 "blind": blind and blind["success"], "blind_ci95": blind and blind["ci95"],
                 "language_swapped": swap and swap["success"], "language_swapped_ci95": swap and swap["ci95"],
                 "swapped_prompt": self.swapped_prompts()[str(task)],
+                "served_success": served and served["success"], "served_ci95": served and served["ci95"],
+                "served_episodes": served and served["episodes"], "served_differs": self.served_differs(task),
             })
         p = LIBERO_PROTOCOL
         result = {
@@ -208,6 +272,9 @@ class Pipeline:
                                 f"{self.args.max_steps or 'config'} steps, float32 on one CPU",
                     "demonstrations": f"{self.args.demos} scripted-expert demonstrations per task (objects drawn "
                                       "uniformly in their BDDL regions, scene seeds 1000+) instead of 50 human ones",
+                    "served_images": f"the served run's frames: the {self.args.image_size} px render brought to "
+                                     f"{p.model_size} px by the client (openpi's resize_with_pad), then to the "
+                                     "encoder's side by the server",
                 },
             },
             "stage_seconds": self.stage_seconds(),
@@ -223,6 +290,7 @@ class Pipeline:
         self.timed("expert", self.expert)
         self.timed("convert", self.convert)
         self.timed("policy", self.train_eval, "policy")
+        self.timed("served", self.served)
         if self.args.controls:
             self.timed("blind", self.train_eval, "blind", ["--model.init_args.wam.blind", "true"])
             self.timed("swap", self.swap)

@@ -1,4 +1,5 @@
-"""``make libero-cpu`` in miniature: 1 task, 2 expert demonstrations, 4 training steps, 1 episode of 24 steps."""
+"""``make libero-cpu`` in miniature: 1 task, 2 expert demonstrations, 4 training steps, 1 episode of 24 steps, in
+process and served."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 
 from vjepa_wam.data.shards import iter_episodes
+from vjepa_wam.sim.results import read_results
 
 TASK = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
 
@@ -29,7 +31,17 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
                                                             "basket", 2)
     assert 0 < row["expert_success"] <= 1 and row["episodes"] == 1 and row["success"] in (0.0, 1.0)
     assert result["protocol"]["seed"] == 7 and result["protocol"]["settle_steps"] == 10
-    assert {"expert", "convert", "policy"} <= set(result["stage_seconds"])
+    assert {"expert", "convert", "policy", "served"} <= set(result["stage_seconds"])
+    # the served evaluation: the same episodes, records of the same fields, its outcome compared per init state
+    (in_process,) = [read_results(p) for p in (out / "policy" / "runs").glob("*/version_*/rollouts/*/episodes.jsonl")]
+    served = read_results(out / "served" / "task00.jsonl")
+    assert [r["episode_id"] for r in served] == [r["episode_id"] for r in in_process] == ["libero_object/00/000"]
+    assert set(served[0]) == set(in_process[0]) and served[0]["init_state"] == 0 and not served[0]["lost"]
+    assert served[0]["instruction"] == in_process[0]["instruction"] == row["language"]
+    assert served[0]["steps"] == 24 or served[0]["success"]
+    assert row["served_episodes"] == 1 and row["served_success"] == float(served[0]["success"])
+    assert row["served_differs"] == ([] if served[0]["success"] == in_process[0]["success"] else [0])
+    assert "connection from" in (out / "served" / "server.log").read_text()
     # the converted episodes hold exactly what the expert recorded (observation t - 1 with action t, upright)
     with h5py.File(out / "raw" / f"{TASK}_demo.hdf5", "r") as f:
         stored = {d: {k: f["data"][d]["obs"][k][()] for k in ("agentview_rgb", "ee_states", "gripper_states")}
@@ -46,7 +58,9 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
         assert episode.instructions == [row["language"]]
     # resumable: a second run finds every stage's output and redoes nothing
     hdf5 = (out / "raw" / f"{TASK}_demo.hdf5").stat().st_mtime_ns
+    served_bytes = (out / "served" / "task00.jsonl").read_bytes()
     versions = sorted((out / "policy" / "runs").glob("*/version_*"))  # one of fit, one of validate
     main(args)
     assert (out / "raw" / f"{TASK}_demo.hdf5").stat().st_mtime_ns == hdf5
     assert sorted((out / "policy" / "runs").glob("*/version_*")) == versions  # neither fit nor validate ran again
+    assert (out / "served" / "task00.jsonl").read_bytes() == served_bytes  # no episode served again
