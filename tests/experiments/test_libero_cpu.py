@@ -41,6 +41,9 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
     assert served[0]["steps"] == 24 or served[0]["success"]
     assert row["served_episodes"] == 1 and row["served_success"] == float(served[0]["success"])
     assert row["served_differs"] == ([] if served[0]["success"] == in_process[0]["success"] else [0])
+    # the same noise per episode: the executed actions' jerk agrees to 5e-7 (relative), where a server of another
+    # --noise-seed gives 0.475 instead of 0.536, 11% off (both measured 2026-12-24; docs/libero_cpu.md)
+    assert served[0]["jerk"] == pytest.approx(in_process[0]["jerk"], rel=1e-3)
     assert "connection from" in (out / "served" / "server.log").read_text()
     # the converted episodes hold exactly what the expert recorded (observation t - 1 with action t, upright)
     with h5py.File(out / "raw" / f"{TASK}_demo.hdf5", "r") as f:
