@@ -21,24 +21,29 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json
 from benchmarks.flops import PEAK_TFLOPS, ViTShape, encoder_context_flops, predictor_flops
 from benchmarks.setup import LatencyConfig, build_setup
+from vjepa_wam.cli import wam_of_configs
 
 EPISODES, FRAMES, FPS = 95_600, 27_612_581, 15  # lerobot droid_1.0.1 meta/info.json
 DECISION_STRIDE = 3  # 15 Hz -> 5 Hz decision steps (configs/pretrain_droid.yaml)
 STEPS, BATCH = 100_000, 192  # paper appendix E
-DROID = LatencyConfig("droid_2view_256px", "vjepa2_1_vitl16", 256, views=2, future_tubelets=4, state_dim=8,
-                      predictor={"depth": 24, "dim": 1024, "heads": 16, "head_dim": 64, "cond_heads": 16})
+DROID_CONFIG = Path(__file__).resolve().parents[1] / "configs" / "pretrain_droid.yaml"
+
+
+def droid_setup():
+    """The model of ``configs/pretrain_droid.yaml`` and its encoder on the meta device (no memory)."""
+    return build_setup(LatencyConfig("droid_2view_256px", wam_of_configs([str(DROID_CONFIG)])), "meta")
 
 
 def plan(mfu: float, text_tokens: int) -> dict:
-    setup = build_setup(DROID, "meta")
+    setup = droid_setup()
     arch = setup.encoder.vit.arch
     vit = ViTShape(arch.depth, arch.dim, int(arch.dim * arch.mlp_ratio), 3 * arch.tubelet_size * arch.patch_size**2)
     g = setup.model.geometry
-    tokens_per_tubelet = g.context_tokens // DROID.views
-    tubelets = 1 + DROID.future_tubelets
+    tokens_per_tubelet = g.tokens_per_tubelet // g.views  # per view
+    tubelets = g.context_tubelets + g.future_tubelets
     # caching runs both encoder calls per sample: the context pass and the whole-clip target pass
-    encode = encoder_context_flops(vit, tokens_per_tubelet, DROID.views)
-    encode += encoder_context_flops(vit, tubelets * tokens_per_tubelet, DROID.views)
+    encode = encoder_context_flops(vit, g.context_tubelets * tokens_per_tubelet, g.views)
+    encode += encoder_context_flops(vit, tubelets * tokens_per_tubelet, g.views)
     train = 3 * predictor_flops(setup.model, text_tokens)  # forward + backward (2x) of the predictor, no expert
     peak = dict(PEAK_TFLOPS)["H100"]["bfloat16"] * 1e12
     rate = peak * mfu
@@ -65,7 +70,7 @@ def plan(mfu: float, text_tokens: int) -> dict:
     return {
         "machine": machine(),
         "source": {"episodes": EPISODES, "frames_per_camera": FRAMES, "fps": FPS, "decision_stride": DECISION_STRIDE,
-                   "views": DROID.views, "resolution": DROID.resolution, "steps": STEPS, "batch": BATCH},
+                   "views": g.views, "resolution": setup.encoder.contract.resolution, "steps": STEPS, "batch": BATCH},
         "assumption": {"gpu": "H100 SXM", "bf16_peak_tflops": peak / 1e12, "mfu": mfu, "text_tokens": text_tokens,
                        "measured": False},
         "cache": {"tokens_per_sample": cached_tokens, "width": arch.dim, "bytes_per_sample_bf16": bytes_per_sample,

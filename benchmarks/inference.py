@@ -22,33 +22,29 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
-from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry, WorldActionModel  # noqa: E402
+from vjepa_wam.models import ActionExpertConfig, PredictorConfig, WorldActionModel  # noqa: E402
+from vjepa_wam.models.config import WAMConfig  # noqa: E402
 from vjepa_wam.models.inference import FastPolicyCore, InferenceOptions  # noqa: E402
 
-# CPU-sized: predictor 4 x 256 over 2 views x 16x16 grid (256 px, patch 16) x (1 + 4) tubelets, expert 4 x 128,
-# chunk 16: the reference token geometry of DROID / real-world at reduced widths.
-CONFIG = {
-    "geometry": {"views": 2, "grid": [16, 16], "context_tubelets": 1, "future_tubelets": 4},
-    "predictor": {"depth": 4, "dim": 256, "heads": 4, "head_dim": 64, "cond_heads": 4},
-    "expert": {"depth": 4, "dim": 128, "heads": 4, "head_dim": 64, "cond_heads": 2, "mlp_hidden": 512},
-    "enc_dim": 64, "text_dim": 384, "state_dim": 8, "action_dim": 7, "chunk": 16, "text_tokens": 16, "batch": 1,
-}
+# CPU-sized: predictor 4 x 256 over 2 views x 16x16 grid (the tiny V-JEPA 2.1 with 16 px patches at 256 px) x (1 + 4)
+# tubelets, expert 4 x 128, chunk 16: the reference token geometry of DROID / real-world at reduced widths; MiniLM's
+# prompt width (synthetic prompt features: no encoder runs, the latents are random).
+WAM = WAMConfig(
+    encoder="vjepa2_1_tiny_p16", image_size=256, text_encoder="minilm_l6", chunk=16,
+    predictor=PredictorConfig(depth=4, dim=256, heads=4, head_dim=64, cond_heads=4),
+    expert=ActionExpertConfig(depth=4, dim=128, heads=4, head_dim=64, cond_heads=2, mlp_hidden=512),
+)  # fmt: skip
+TEXT_TOKENS, BATCH = 16, 1
 
 
 def build() -> tuple[WorldActionModel, tuple]:
-    c = CONFIG
-    g = c["geometry"]
-    model = WorldActionModel(
-        c["enc_dim"], c["text_dim"], c["state_dim"], c["action_dim"], c["chunk"],
-        TokenGeometry(g["views"], tuple(g["grid"]), g["context_tubelets"], g["future_tubelets"]),
-        PredictorConfig(**c["predictor"]), ActionExpertConfig(**c["expert"]),
-    ).eval()
-    b = c["batch"]
+    model = WAM.build_model().eval()
+    b, enc_dim = BATCH, WAM.encoder_contract().dim
     args = (
-        torch.randn(b, model.geometry.context_tokens, c["enc_dim"]),
-        torch.randn(b, c["text_tokens"], c["text_dim"]),
-        torch.ones(b, c["text_tokens"], dtype=torch.bool),
-        torch.randn(b, c["state_dim"]),
+        torch.randn(b, model.geometry.context_tokens, enc_dim),
+        torch.randn(b, TEXT_TOKENS, WAM.text_dim()),
+        torch.ones(b, TEXT_TOKENS, dtype=torch.bool),
+        torch.randn(b, WAM.state_dim),
     )
     return model, args
 
@@ -73,7 +69,6 @@ def interleaved_ms(fns: dict, repeats: int, warmup: int = 2) -> dict[str, dict[s
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--euler-steps", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (CPU time is the compute at 1)")
     ap.add_argument("--out", default=None, help="results directory (default benchmarks/results)")
     args = ap.parse_args()
@@ -81,8 +76,8 @@ def main() -> None:
     load = [round(x, 2) for x in os.getloadavg()]
     torch.manual_seed(0)
     model, inputs = build()
-    noise = torch.randn(CONFIG["batch"], CONFIG["chunk"], CONFIG["action_dim"])
-    steps = args.euler_steps
+    noise = torch.randn(BATCH, WAM.chunk, WAM.action_dim)
+    steps = WAM.euler_steps
     cores = {name: FastPolicyCore(model, None, InferenceOptions(cached_interface=name == "cached"), euler_steps=steps)
              for name in ("cached", "naive")}
     for core in cores.values():
@@ -95,7 +90,8 @@ def main() -> None:
     reference = model.predict_actions(*inputs, steps=steps, noise_BKA=noise)
     diff = max(float((core(context, state, noise) - reference).abs().max()) for core in cores.values())
     payload = {
-        "config": CONFIG, "euler_steps": steps, "cached_ms": round(cached, 3), "naive_ms": round(naive, 3),
+        "config": {"wam": WAM.to_dict(), "text_tokens": TEXT_TOKENS, "batch": BATCH}, "euler_steps": steps,
+        "cached_ms": round(cached, 3), "naive_ms": round(naive, 3),
         "speedup": round(naive / cached, 3), "cached_cpu_ms": round(cached_cpu, 3), "naive_cpu_ms": round(naive_cpu, 3),
         "speedup_cpu_time": round(naive_cpu / cached_cpu, 3), "max_abs_diff": diff, "repeats": args.repeats,
         "threads": torch.get_num_threads(), "load_average_at_start": load, "machine": machine(),

@@ -232,7 +232,7 @@ def gains(variants: dict[str, dict]) -> list[dict]:
 def reference_config_flops() -> dict:
     """The reference three-view 256 px decision counted on the meta device (no memory, any machine)."""
     setup = build_setup(REFERENCE, "meta")
-    core = FastPolicyCore(setup.model, setup.encoder, InferenceOptions(), euler_steps=setup.config.euler_steps)
+    core = FastPolicyCore(setup.model, setup.encoder, InferenceOptions(), euler_steps=setup.config.wam.euler_steps)
     core.set_prompt(setup.text_BLE, None)  # all tokens valid (a mask cannot be inspected on the meta device)
 
     def fast() -> torch.Tensor:

@@ -21,6 +21,7 @@ Writes benchmarks/results/serve_<device>.json (``_reference`` / ``_cpu`` appende
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import re
@@ -50,22 +51,13 @@ def synthetic_export(out: Path, name: str) -> Path:
     from safetensors.torch import save_file
 
     from benchmarks.setup import CPU, REFERENCE
-    from vjepa_wam.encoders import encoder_entry
-    from vjepa_wam.models import ActionExpertConfig, PredictorConfig
-    from vjepa_wam.models.config import WAMConfig
-    from vjepa_wam.policy.policy_config import PolicyConfig
     from vjepa_wam.policy.export import CONFIG, WEIGHTS, write_manifest
+    from vjepa_wam.policy.policy_config import PolicyConfig
 
-    r = {"reference": REFERENCE, "cpu": CPU}[name]
-    image_size = None if r.resolution == encoder_entry(r.encoder).contract.resolution else r.resolution
-    unit = {"mode": "quantile", "actions_low": [-1.0] * r.action_dim, "actions_high": [1.0] * r.action_dim,
-            "state_low": [-1.0] * r.state_dim, "state_high": [1.0] * r.state_dim}
-    model = WAMConfig(
-        encoder=r.encoder, image_size=image_size, text_encoder="tiny_text",
-        views=["head", "left_wrist", "right_wrist"][: r.views], state_dim=r.state_dim, action_dim=r.action_dim,
-        chunk=r.chunk, future_tubelets=r.future_tubelets, predictor=PredictorConfig(**r.predictor),
-        expert=ActionExpertConfig(**r.expert),
-    )  # fmt: skip
+    wam = {"reference": REFERENCE, "cpu": CPU}[name].wam
+    unit = {"mode": "quantile", "actions_low": [-1.0] * wam.action_dim, "actions_high": [1.0] * wam.action_dim,
+            "state_low": [-1.0] * wam.state_dim, "state_high": [1.0] * wam.state_dim}
+    model = dataclasses.replace(wam, text_encoder="tiny_text")  # the served prompt is encoded on the fly
     config = PolicyConfig(model=model, encoder_contract_key=model.encoder_contract().key(), normalizer=unit,
                           training={"stage": "random init (latency only)"})
     out.mkdir(parents=True, exist_ok=True)

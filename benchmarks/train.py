@@ -28,7 +28,7 @@ import os
 import statistics
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -37,7 +37,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json
 from benchmarks.flops import count_flops, device_peak_tflops, device_slug, measure_cpu_peak_tflops
 from vjepa_wam import constants as K
-from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry, WorldActionModel
+from vjepa_wam.cli import wam_of_configs
+from vjepa_wam.models import ActionExpertConfig, PredictorConfig, WorldActionModel
+from vjepa_wam.models.config import WAMConfig
 from vjepa_wam.models.inference import compile_repeated_blocks
 
 LIBERO_RECIPE = {"steps": 21_360, "global_batch": 128, "gpus": 8}
@@ -45,44 +47,34 @@ LIBERO_RECIPE = {"steps": 21_360, "global_batch": 128, "gpus": 8}
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """A benchmarked training setting (one context + ``future_tubelets`` tubelets per sample).
+    """A benchmarked training setting.
 
     Args:
         name: label in the JSON.
-        encoder: encoder registry name (its contract fixes resolution and grid).
-        views: camera views.
-        future_tubelets: predicted tubelets.
-        chunk: action chunk length.
-        action_dim: action dims.
-        state_dim: state dims.
-        text_dim: text-encoder width.
+        wam: the model (encoder and its input size, views, tubelets, chunk, widths, predictor, expert); its text
+            encoder fixes only the prompt width here (synthetic prompt features, nothing is loaded).
         text_tokens: padded prompt length (a quarter of it padding in the synthetic masks).
         batch: samples per step on one device.
-        predictor: PredictorConfig overrides.
-        expert: ActionExpertConfig overrides.
     """
 
     name: str
-    encoder: str
-    views: int = 2
-    future_tubelets: int = 4
-    chunk: int = 32
-    action_dim: int = 7
-    state_dim: int = 8
-    text_dim: int = 4096
+    wam: WAMConfig
     text_tokens: int = 32
     batch: int = 16
-    predictor: dict = field(default_factory=dict)
-    expert: dict = field(default_factory=dict)
 
 
-# LIBERO reference (docs/reference.md "Token geometry"): 2 views at 224 px (14x14), 1 + 4 tubelets, chunk 32, T5-XXL;
+REPO = Path(__file__).resolve().parents[1]
+# LIBERO reference: the model of configs/libero.yaml (2 views at 224 px (14x14), 1 + 4 tubelets, chunk 32, T5-XXL);
 # 16 samples per GPU = the global batch 128 on 8 GPUs.
-LIBERO = TrainConfig("libero_reference", "vjepa2_1_vitl16")
+LIBERO = TrainConfig("libero_reference", wam_of_configs([str(REPO / "configs" / "libero.yaml")]))
 CPU = TrainConfig(
-    "cpu_2view_64px", "vjepa2_1_tiny", chunk=16, text_dim=384, text_tokens=16, batch=4,
-    predictor={"depth": 4, "dim": 128, "heads": 2, "head_dim": 64, "cond_heads": 2},
-    expert={"depth": 4, "dim": 128, "heads": 2, "head_dim": 64, "cond_heads": 2, "mlp_hidden": 512},
+    "cpu_2view_64px",
+    WAMConfig(
+        encoder="vjepa2_1_tiny", text_encoder="minilm_l6", chunk=16,
+        predictor=PredictorConfig(depth=4, dim=128, heads=2, head_dim=64, cond_heads=2),
+        expert=ActionExpertConfig(depth=4, dim=128, heads=2, head_dim=64, cond_heads=2, mlp_hidden=512),
+    ),
+    text_tokens=16, batch=4,
 )  # fmt: skip
 CONFIGS = {c.name: c for c in (LIBERO, CPU)}
 # name -> (latent mode, activation checkpointing, torch.compile)
@@ -97,39 +89,33 @@ VARIANTS = {
 
 
 def build(config: TrainConfig, device: str, ckpt: bool, seed: int = 0):
-    """(model, frozen encoder) on ``device``."""
-    from vjepa_wam.encoders import build_encoder
-
-    c = config
+    """(model, frozen encoder) of ``config.wam`` on ``device``; ``ckpt``: activation checkpointing of the predictor."""
+    wam = dataclasses.replace(config.wam, predictor=dataclasses.replace(config.wam.predictor, grad_checkpointing=ckpt))
     with torch.device(device):  # parameters initialized on the device itself (seconds faster on a GPU)
-        encoder = build_encoder(c.encoder, device=device)
-    geometry = TokenGeometry(c.views, encoder.contract.grid, 1, c.future_tubelets)
+        encoder = wam.build_encoder(device)
     torch.manual_seed(seed)
     with torch.device(device):
-        model = WorldActionModel(
-            encoder.contract.dim, c.text_dim, c.state_dim, c.action_dim, c.chunk, geometry,
-            PredictorConfig(**c.predictor, grad_checkpointing=ckpt), ActionExpertConfig(**c.expert),
-        )  # fmt: skip
+        model = wam.build_model()
     return model.train(), encoder
 
 
 def synthetic_batch(config: TrainConfig, model: WorldActionModel, encoder, device: str, online: bool) -> dict:
     """One batch in the data pipeline's keys; online batches carry the uint8 clip instead of latents."""
-    c, g, b = config, model.geometry, config.batch
+    c, w, g, b = config, config.wam, model.geometry, config.batch
     gen = torch.Generator().manual_seed(1)
     text_mask = torch.ones(b, c.text_tokens, dtype=torch.bool)
     text_mask[:, c.text_tokens - c.text_tokens // 4 :] = False
     batch = {
-        K.TEXT_TOKENS: torch.randn(b, c.text_tokens, c.text_dim, generator=gen),
+        K.TEXT_TOKENS: torch.randn(b, c.text_tokens, w.text_dim(), generator=gen),
         K.TEXT_MASK: text_mask,
-        K.STATE: torch.randn(b, c.state_dim, generator=gen),
-        K.ACTIONS: torch.rand(b, c.chunk, c.action_dim, generator=gen) * 2 - 1,
-        K.ACTION_MASK: torch.ones(b, c.chunk, c.action_dim, dtype=torch.bool),
+        K.STATE: torch.randn(b, w.state_dim, generator=gen),
+        K.ACTIONS: torch.rand(b, w.chunk, w.action_dim, generator=gen) * 2 - 1,
+        K.ACTION_MASK: torch.ones(b, w.chunk, w.action_dim, dtype=torch.bool),
     }
     if online:
         r = encoder.contract.resolution
-        frames = 2 * (1 + c.future_tubelets)
-        batch[K.VIDEO] = torch.randint(0, 256, (b, c.views, frames, 3, r, r), generator=gen, dtype=torch.uint8)
+        frames = encoder.contract.tubelet_size * (g.context_tubelets + g.future_tubelets)
+        batch[K.VIDEO] = torch.randint(0, 256, (b, g.views, frames, 3, r, r), generator=gen, dtype=torch.uint8)
     else:
         d = encoder.contract.dim
         batch[K.CONTEXT_LATENTS] = torch.randn(b, g.context_tokens, d, generator=gen)

@@ -5,19 +5,19 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry, WorldActionModel
+from tests.models.tiny import ACTION_DIM, CHUNK, STATE_DIM, TEXT_DIM, tiny_wam_config
+from vjepa_wam.models import WorldActionModel
 
-ENC_DIM, TEXT_DIM, STATE_DIM, ACTION_DIM, CHUNK, TEXT_TOKENS = 32, 24, 8, 7, 8, 5
+TEXT_TOKENS = 5
 
 
-def make_wam(enc_dim: int = ENC_DIM, views: int = 2, grid: tuple[int, int] = (4, 4), seed: int = 0) -> WorldActionModel:
-    """2-layer model, re-initialized so that every path (interface, prompt, gates) carries signal."""
+def make_wam(
+    encoder: str = "dinov2_tiny", image_size: int | None = 32, views: int = 2, seed: int = 0
+) -> WorldActionModel:
+    """2-layer model of :func:`tests.models.tiny.tiny_wam_config` (``image_size`` sets the grid, None: the encoder's
+    own), re-initialized so that every path (interface, prompt, gates) carries signal."""
     torch.manual_seed(seed)
-    model = WorldActionModel(
-        enc_dim, TEXT_DIM, STATE_DIM, ACTION_DIM, CHUNK, TokenGeometry(views, grid, 1, 2),
-        PredictorConfig(depth=2, dim=64, heads=4, head_dim=16, cond_heads=4),
-        ActionExpertConfig(depth=2, dim=32, heads=4, head_dim=16, cond_heads=2, mlp_hidden=64, time_embed_dim=32),
-    ).eval()  # fmt: skip
+    model = tiny_wam_config(encoder, image_size, views).build_model().eval()
     with torch.no_grad():  # unit-gain weights: the actions depend on every path at O(1), not at 1e-4
         for name, p in model.named_parameters():
             if p.dim() == 2:

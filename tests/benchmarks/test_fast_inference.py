@@ -141,7 +141,7 @@ def test_prompt_cache_follows_a_new_prompt(wam, inputs_factory):
 
 def test_with_tiny_encoder_matches_reference(wam_factory, inputs_factory):
     encoder = build_encoder("vjepa2_1_tiny")
-    model = wam_factory(enc_dim=encoder.contract.dim, views=2, grid=encoder.contract.grid)
+    model = wam_factory(encoder="vjepa2_1_tiny", image_size=None)
     x = inputs_factory(model)
     r = encoder.contract.resolution
     video = torch.randint(0, 256, (2, 2, 2, 3, r, r), generator=torch.Generator().manual_seed(5), dtype=torch.uint8)
@@ -191,7 +191,7 @@ def test_host_to_device_probe():
 
 def test_bf16_model_keeps_fp32_rope_coordinates(wam_factory):
     """``Module.to(bf16)`` must not round the predictor's coordinates or RoPE tables (14x14 grid)."""
-    model = wam_factory(grid=(14, 14))
+    model = wam_factory(image_size=112)  # dinov2_tiny: 8 px patches
     reference_cos = model.predictor.rope_cos.clone()
     model.to(torch.bfloat16)
     assert model.predictor.coords_N3.dtype == torch.float32 and model.predictor.rope_cos.dtype == torch.float32

@@ -52,7 +52,7 @@ def test_closed_form_equals_counted_reference_decision(wam_factory, inputs_facto
     from vjepa_wam.encoders import build_encoder
 
     encoder = build_encoder("vjepa2_1_tiny")
-    model = wam_factory(enc_dim=encoder.contract.dim, views=2, grid=encoder.contract.grid)
+    model = wam_factory(encoder="vjepa2_1_tiny", image_size=None)
     x = inputs_factory(model, b=1, padded=False)
     r = encoder.contract.resolution
     pixels = encoder.preprocess(torch.randint(0, 256, (1, 2, 2, 3, r, r), dtype=torch.uint8))

@@ -48,7 +48,7 @@ def test_latency_protocol_end_to_end_on_cpu(tmp_path):
                          "--variants", variants, "--out", str(tmp_path)])  # fmt: skip
     assert path == tmp_path / "latency_cpu.json"
     data = json.loads(path.read_text())
-    assert data["protocol"]["processes_done"] == 2 and data["config"]["views"] == 3
+    assert data["protocol"]["processes_done"] == 2 and len(data["config"]["wam"]["views"]) == 3
     ref, fast = data["variants"]["reference_fp32"], data["variants"]["fast_fp32"]
     for v in (ref, fast):
         assert v["processes"] == 2 and v["timed_calls"] == 4

@@ -1,23 +1,47 @@
-"""Tiny model factories and synthetic batches for model tests."""
+"""Tiny model configs, models and synthetic batches for model tests.
+
+The model is built the one way the project builds it, ``WAMConfig.build_model``: a tiny registry encoder
+(``dinov2_tiny``: 32-d features; at 32 px a 4 x 4 grid) and the tiny random text encoder (32-d) give the widths.
+"""
 
 from __future__ import annotations
+
+import dataclasses
 
 import torch
 
 from vjepa_wam import constants as K
-from vjepa_wam.models import ActionExpertConfig, PredictorConfig, TokenGeometry, WorldActionModel
+from vjepa_wam.models import ActionExpertConfig, PredictorConfig, WorldActionModel
+from vjepa_wam.models.config import WAMConfig
 
-ENC_DIM, TEXT_DIM, STATE_DIM, ACTION_DIM, CHUNK = 32, 24, 8, 7, 8
+
+def tiny_wam_config(
+    encoder: str = "dinov2_tiny", image_size: int | None = 32, views: int = 2, future_queries: bool = True,
+    depth: int = 2,
+) -> WAMConfig:
+    """A 2-layer model over ``views`` cameras, 1 context + 2 future tubelets, chunks of 8 (``image_size`` sets the
+    grid: side // patch, None the entry's own)."""
+    return WAMConfig(
+        encoder=encoder, image_size=image_size, text_encoder="tiny_text", views=[f"cam{i}" for i in range(views)],
+        state_dim=8, action_dim=7, chunk=8, context_tubelets=1, future_tubelets=2,
+        predictor=PredictorConfig(depth=depth, dim=64, heads=4, head_dim=16, cond_heads=4,
+                                  future_queries=future_queries),
+        expert=ActionExpertConfig(depth=depth, dim=32, heads=4, head_dim=16, cond_heads=2, mlp_hidden=64,
+                                  time_embed_dim=32),
+    ).checked()  # fmt: skip
 
 
-def tiny_wam(
-    geometry: TokenGeometry | None = None, future_queries: bool = True, seed: int = 0, depth: int = 2
-) -> WorldActionModel:
+TINY = tiny_wam_config()
+ENC_DIM, TEXT_DIM = TINY.encoder_contract().dim, TINY.text_dim()
+STATE_DIM, ACTION_DIM, CHUNK = TINY.state_dim, TINY.action_dim, TINY.chunk
+
+
+def tiny_wam(future_queries: bool = True, seed: int = 0, depth: int = 2) -> WorldActionModel:
     torch.manual_seed(seed)
-    g = geometry or TokenGeometry(views=2, grid=(4, 4), context_tubelets=1, future_tubelets=2)
-    pred = PredictorConfig(depth=depth, dim=64, heads=4, head_dim=16, cond_heads=4, future_queries=future_queries)
-    exp = ActionExpertConfig(depth=depth, dim=32, heads=4, head_dim=16, cond_heads=2, mlp_hidden=64, time_embed_dim=32)
-    return WorldActionModel(ENC_DIM, TEXT_DIM, STATE_DIM, ACTION_DIM, CHUNK, g, pred, exp)
+    return dataclasses.replace(
+        TINY, predictor=dataclasses.replace(TINY.predictor, depth=depth, future_queries=future_queries),
+        expert=dataclasses.replace(TINY.expert, depth=depth),
+    ).build_model()  # fmt: skip
 
 
 def randomize_zero_inits(model: torch.nn.Module, std: float = 0.05) -> None:
