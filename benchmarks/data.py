@@ -23,19 +23,22 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json
+from vjepa_wam.cli import wam_of_configs
+from vjepa_wam.models.config import WAMConfig
 
 LIBERO_DEMOS, LIBERO_FRAMES, LIBERO_IMAGE = 1693, 273_000, 128
 PRECISION_BYTES = {"bf16": 2, "fp16": 2, "fp8": 1}
 
 
-def token_bytes(views: int = 2, context_tubelets: int = 1, future_tubelets: int = 4) -> dict:
-    """Latent bytes per sample of every registered encoder and precision (context + target tokens only)."""
+def token_bytes(wam: WAMConfig) -> dict:
+    """Latent bytes per sample of every registered encoder and precision (context + target tokens only), in the
+    token layout of ``wam`` (its views and tubelets; each encoder at its own input size)."""
     from vjepa_wam.encoders import encoder_entry, list_encoders
 
     rows = {}
     for name in list_encoders():
         c = encoder_entry(name).contract
-        tokens = (context_tubelets + future_tubelets) * views * c.grid[0] * c.grid[1]
+        tokens = (wam.context_tubelets + wam.future_tubelets) * len(wam.views) * c.grid[0] * c.grid[1]
         rows[name] = {
             "tokens": tokens,
             "dim": c.dim,
@@ -120,7 +123,7 @@ def run(args: argparse.Namespace) -> dict:
             row = {name: throughput(d) for name, d in dm.items()}
             row["online_plus_tiny_encoder"] = throughput(dm["online"], encoder)
             results["loader_samples_per_s"][f"workers_{workers}"] = row
-    per_sample = token_bytes()
+    per_sample = token_bytes(wam_of_configs([str(Path(__file__).resolve().parents[1] / "configs" / "libero.yaml")]))
     results["latent_bytes_per_sample_libero_geometry"] = per_sample
     results["libero_cache_estimate"] = libero_estimate(per_sample)
     return results

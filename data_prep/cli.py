@@ -5,7 +5,7 @@ Subcommands, in the order a dataset goes through them::
     vjepa-wam-prep libero-hdf5 --src DIR --out ROOT        # or: lerobot --src DIR --out ROOT --preset libero
     vjepa-wam-prep stats --root ROOT
     vjepa-wam-prep text --root ROOT --text-encoder t5_v1_1_xxl --path /models/t5-v1_1-xxl
-    vjepa-wam-prep latents --root ROOT --encoder vjepa2_1_vitl16 --weights vjepa2_1_vitl_dist_vitG_384.pt
+    vjepa-wam-prep latents --root ROOT --config configs/libero.yaml   # the model config's encoder, size, chunk
     torchrun --nproc_per_node 8 --no-python vjepa-wam-prep latents ...   # or srun: the ranks share the shards
 """
 
@@ -91,23 +91,39 @@ def _text(args: argparse.Namespace) -> None:
     print(f"prompt embeddings -> {out}")
 
 
+def latents_model_config(configs: Sequence[str] | None, ckpt: str | None):
+    """The :class:`~vjepa_wam.models.config.WAMConfig` the latents follow: the training config files' (merged, later
+    wins) or the one a checkpoint records; exactly one of the two."""
+    from vjepa_wam.checkpoint_file import CKPT_KEY, read_checkpoint
+    from vjepa_wam.cli import wam_of_configs
+    from vjepa_wam.models.config import WAMConfig
+
+    if bool(configs) == bool(ckpt):
+        raise ValueError("give the model config once: --config FILE (the training config, repeatable) or --ckpt PATH")
+    if configs:
+        return wam_of_configs(list(configs))
+    return WAMConfig.from_dict(read_checkpoint(ckpt, "--ckpt")[CKPT_KEY].get("wam"), f"--ckpt {ckpt}: {CKPT_KEY}.wam")
+
+
 def _latents(args: argparse.Namespace) -> None:
     import torch
 
     from data_prep.latents import write_latents
 
-    spec = SampleSpec(tuple(args.clip_offsets), args.context_frames, args.chunk, args.stride, args.action_stride)
+    wam = latents_model_config(args.config, args.ckpt)
+    spec = SampleSpec(tuple(args.clip_offsets), args.context_frames, chunk=wam.chunk, decision_stride=args.stride,
+                      action_stride=args.action_stride)
     out = write_latents(
         args.root,
-        args.encoder,
-        weights=args.weights,
+        wam.encoder,
+        weights=wam.encoder_weights,
         precision=args.precision,
         batch_size=args.batch_size,
         num_workers=args.num_workers,
         device=args.device,
         spec=spec,
-        views=args.views,
-        image_size=args.image_size,
+        views=wam.views,
+        image_size=wam.image_size,
         skip_corrupt=args.skip_corrupt_shards,
         wait_hours=args.wait_hours,
     )
@@ -209,16 +225,31 @@ def _add_text(sub) -> None:
     p.set_defaults(func=_text)
 
 
+class _Replaced(argparse.Action):
+    """A flag whose value now comes from the model config: one error naming the replacement."""
+
+    def __init__(self, option_strings, dest, field: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, nargs="*", help=argparse.SUPPRESS, **kwargs)
+        self.field = field
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        parser.error(f"{option_string} was replaced by --config/--ckpt: the {self.field.replace('_', ' ')} is the "
+                     f"model config's model.init_args.wam.{self.field}")
+
+
 def _add_latents(sub) -> None:
     p = sub.add_parser("latents", help="run the frozen encoder once -> ROOT/latents/<encoder>-<contract>-<precision>/")
     p.add_argument("--root", required=True, help="converted dataset root")
-    p.add_argument(
-        "--encoder", required=True, help="visual encoder registry name (e.g. vjepa2_1_vitl16, vjepa2_1_tiny)"
-    )
-    p.add_argument("--weights", default=None, help="encoder weights file (official checkpoint)")
-    p.add_argument(
-        "--image-size", type=int, default=None, help="encoder input resolution override (e.g. 256 for DROID)"
-    )
+    model = p.add_mutually_exclusive_group(required=True)
+    model.add_argument(
+        "--config", action="append", metavar="FILE",
+        help="the training config (repeatable, merged in order, as `vjepa-wam fit --config`): its "
+        "model.init_args.wam gives the encoder, its weights and input size, the views and the chunk",
+    )  # fmt: skip
+    model.add_argument("--ckpt", metavar="PATH", help="a training checkpoint: the model config it records")
+    for flag, field in (("--encoder", "encoder"), ("--weights", "encoder_weights"), ("--image-size", "image_size"),
+                        ("--chunk", "chunk"), ("--views", "views")):
+        p.add_argument(flag, action=_Replaced, field=field, dest=f"replaced_{field}")
     p.add_argument("--precision", choices=("bf16", "fp16", "fp8"), default="bf16", help="latent storage precision")
     p.add_argument("--batch-size", type=int, default=8, help="clips per encoder call")
     p.add_argument("--num-workers", type=int, default=0, help="dataloader workers cutting clips")
@@ -231,9 +262,7 @@ def _add_latents(sub) -> None:
     )
     p.add_argument("--clip-offsets", type=int, nargs="+", default=list(CLIP_OFFSETS_LIBERO), help="clip frame offsets")
     p.add_argument("--context-frames", type=int, default=2, help="observed leading clip frames")
-    p.add_argument("--chunk", type=int, default=32, help="action-chunk length stored per sample (0: none)")
     p.add_argument("--action-stride", type=int, default=1, help="frames between chunk steps")
-    p.add_argument("--views", nargs="+", default=None, help="views in model order (default: all stored)")
     p.add_argument(
         "--wait-hours", type=float, default=24.0,
         help="under torchrun / srun: how long a rank that has finished its shards waits for the others (default: 24)",

@@ -231,12 +231,12 @@ def join_ranks(wait_hours: float) -> Ranks:
 def write_latents(
     root: str | Path,
     encoder: str,
+    spec: SampleSpec,
     weights: str | None = None,
     precision: str = "bf16",
     batch_size: int = 8,
     num_workers: int = 0,
     device: str = "auto",
-    spec: SampleSpec | None = None,
     views: list[str] | None = None,
     image_size: int | None = None,
     skip_corrupt: bool = False,
@@ -252,7 +252,7 @@ def write_latents(
     """
     from vjepa_wam.encoders import build_encoder
 
-    root, spec = Path(root), spec or SampleSpec()
+    root = Path(root)
     manifest = load_manifest(root)
     views = list(views or manifest["views"])
     missing = [v for v in views if v not in manifest["views"]]

@@ -27,8 +27,10 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import yaml
 
 from data_prep.latents import write_latents
 from data_prep.text import write_text_cache
@@ -467,6 +469,15 @@ def write_encoder_weights(path: str | Path, encoder: str = "vjepa2_1_tiny", seed
 
 
 # -- damaged shards -----------------------------------------------------------------------------------------
+def write_model_config(path: str | Path, **wam: Any) -> Path:
+    """A training-config fragment holding only ``model.init_args.wam`` (the fields given; the rest WAMConfig's), what
+    ``vjepa-wam-prep latents --config`` reads."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(path, yaml.safe_dump({"model": {"init_args": {"wam": wam}}}))
+    return path
+
+
 def flip_bit(path: str | Path, fraction: float = 0.5) -> None:
     """Flips one bit at ``fraction`` of a file's length: same size, as bit rot does."""
     path = Path(path)

@@ -26,9 +26,11 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -74,26 +76,33 @@ def prepare_data(data_root: Path, raw: Path, episodes: int, log: list[dict], enc
     else:
         run([sys.executable, "-m", "experiments.demo_gen", "--out", str(raw), "--episodes", str(episodes),
              "--workers", "2", "--noise", EXPERT_NOISE], log)
-    convert_and_encode(data_root, raw, log, encoder, ("agentview_rgb",), CLIP_OFFSETS, CHUNK, image_size)
+    wam = {"encoder": encoder} | ({} if image_size is None else {"image_size": image_size})
+    convert_and_encode(data_root, raw, log, ("agentview_rgb",), CLIP_OFFSETS, wam=wam)
 
 
-def convert_and_encode(data_root: Path, raw: Path, log: list[dict], encoder: str, views: Sequence[str],
-                       clip_offsets: Sequence[str], chunk: str, image_size: int | None = None,
-                       text_encoder: str = TEXT_ENCODER) -> None:
-    """LIBERO-layout HDF5 files under ``raw`` -> ``libero-hdf5`` shards -> ``stats`` -> ``text`` -> ``latents`` of
-    ``encoder`` (each step only when its output is missing; latents resume shard by shard)."""
+def convert_and_encode(data_root: Path, raw: Path, log: list[dict], views: Sequence[str], clip_offsets: Sequence[str],
+                       configs: Sequence[Path] = (DEMO_CONFIG,), wam: Mapping[str, Any] | None = None) -> None:
+    """LIBERO-layout HDF5 files under ``raw`` (observation keys ``views``) -> ``libero-hdf5`` shards -> ``stats`` ->
+    ``text`` -> ``latents`` (each step only when its output is missing; latents resume shard by shard).  The text
+    encoder and the latents follow the model of the training ``configs`` (``wam``: fields set over them, the
+    overrides a run gives ``vjepa-wam fit`` as ``--model.init_args.wam.*``)."""
     prep = _bin("vjepa-wam-prep")
-    if not (data_root / "manifest.json").is_file():
-        run([prep, "libero-hdf5", "--src", str(raw), "--out", str(data_root), "--views", *views], log)
-    if not (data_root / "stats.json").is_file():
-        run([prep, "stats", "--root", str(data_root)], log)
-    if not (data_root / "text" / text_encoder).is_dir():
-        run([prep, "text", "--root", str(data_root), "--text-encoder", text_encoder], log)
-    latents = [prep, "latents", "--root", str(data_root), "--encoder", encoder, "--clip-offsets", *clip_offsets,
-               "--chunk", chunk, "--device", "cpu", "--batch-size", "64"]
-    if image_size is not None:
-        latents += ["--image-size", str(image_size)]
-    run(latents, log)  # resumable: finished latent shards are kept
+    with tempfile.TemporaryDirectory() as tmp:
+        configs = [*configs]
+        if wam:
+            fragment = Path(tmp) / "wam.yaml"
+            fragment.write_text(yaml.safe_dump({"model": {"init_args": {"wam": dict(wam)}}}))
+            configs.append(fragment)
+        text_encoder = wam_of_configs(configs).text_encoder
+        if not (data_root / "manifest.json").is_file():
+            run([prep, "libero-hdf5", "--src", str(raw), "--out", str(data_root), "--views", *views], log)
+        if not (data_root / "stats.json").is_file():
+            run([prep, "stats", "--root", str(data_root)], log)
+        if not (data_root / "text" / text_encoder).is_dir():
+            run([prep, "text", "--root", str(data_root), "--text-encoder", text_encoder], log)
+        latents = [prep, "latents", "--root", str(data_root), *[a for c in configs for a in ("--config", str(c))],
+                   "--clip-offsets", *clip_offsets, "--device", "cpu", "--batch-size", "64"]
+        run(latents, log)  # resumable: finished latent shards are kept
 
 
 def check_task_layout(summary_path: Path, data_root: Path) -> None:

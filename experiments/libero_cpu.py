@@ -46,8 +46,7 @@ IMAGE_SIZE = 64
 
 def _protocol_values() -> dict[str, Any]:
     base = yaml.safe_load(CONFIGS[0].read_text())["data"]["init_args"]
-    model = yaml.safe_load(CONFIGS[0].read_text())["model"]["init_args"]["wam"]
-    return {"clip_offsets": [str(o) for o in base["clip_offsets"]], "chunk": str(model["chunk"])}
+    return {"clip_offsets": [str(o) for o in base["clip_offsets"]]}
 
 
 class Pipeline:
@@ -97,8 +96,7 @@ class Pipeline:
 
     def convert(self) -> None:
         p = _protocol_values()
-        convert_and_encode(self.data, self.raw, [], ENCODER, VIEWS, p["clip_offsets"], p["chunk"],
-                           self.args.image_size)
+        convert_and_encode(self.data, self.raw, [], VIEWS, p["clip_offsets"], CONFIGS)
 
     def train_eval(self, name: str, overrides: Sequence[str] = ()) -> dict:
         if len(self.records(name)) >= self.args.episodes * len(self.args.tasks):

@@ -68,12 +68,12 @@ def test_instruction_choice_is_seeded_and_covers_all():
 
 
 def test_spec_validation_and_droid_geometry():
-    spec = SampleSpec(CLIP_OFFSETS_DROID, 2, 0, decision_stride=3)
+    spec = SampleSpec(CLIP_OFFSETS_DROID, 2, chunk=0, decision_stride=3)
     assert (spec.context_tubelets, spec.future_tubelets) == (1, 4) and list(spec.decision_steps(10)) == [0, 3, 6, 9]
     with pytest.raises(ValueError, match="even number"):
-        SampleSpec((-4, 0, 4))
+        SampleSpec((-4, 0, 4), chunk=0)
     with pytest.raises(ValueError, match="contain 0"):
-        SampleSpec((1, 2, 3, 4))
+        SampleSpec((1, 2, 3, 4), chunk=0)
 
 
 def test_augmentation_is_shared_across_frames_and_views():

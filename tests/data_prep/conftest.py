@@ -28,3 +28,14 @@ def libero_src(tmp_path):
         seed=2,
     )
     return src
+
+
+@pytest.fixture
+def converted_root(libero_src, tmp_path):
+    """``libero_src`` converted: four one-episode shards."""
+    from data_prep.libero_hdf5 import LiberoHDF5Source
+    from data_prep.shards import write_dataset
+
+    out = tmp_path / "root"
+    write_dataset(LiberoHDF5Source(libero_src), out, shard_size=1)
+    return out

@@ -13,7 +13,7 @@ import pytest
 from data_prep.cli import main
 from data_prep.libero_hdf5 import LiberoHDF5Source
 from data_prep.shards import write_dataset
-from data_prep.testing import flip_bit, relist_shard, write_foreign_tar
+from data_prep.testing import flip_bit, relist_shard, write_foreign_tar, write_model_config
 from vjepa_wam.data.shards import iter_episodes
 
 
@@ -37,9 +37,10 @@ def test_a_bit_flip_makes_stats_fail_naming_the_shard(root, capsys):
     assert "3 episodes (1 corrupt shards skipped)" in capsys.readouterr().out
 
 
-def test_a_bit_flip_makes_latents_fail_and_a_skipped_shard_is_encoded_once_intact(root, capsys):
-    args = ["latents", "--root", str(root), "--encoder", "vjepa2_1_tiny", "--device", "cpu", "--chunk", "4",
-            "--stride", "3", "--num-workers", "1"]
+def test_a_bit_flip_makes_latents_fail_and_a_skipped_shard_is_encoded_once_intact(root, capsys, tmp_path):
+    config = write_model_config(tmp_path / "model.yaml", encoder="vjepa2_1_tiny", chunk=4)
+    args = ["latents", "--root", str(root), "--config", str(config), "--device", "cpu", "--stride", "3",
+            "--num-workers", "1"]
     shard = root / "shards" / "episodes-000001.tar"
     intact = shard.read_bytes()
     flip_bit(shard, 0.7)
@@ -60,8 +61,9 @@ def test_a_bit_flip_makes_latents_fail_and_a_skipped_shard_is_encoded_once_intac
 
 
 @pytest.mark.parametrize("command", ["stats", "latents"])
-def test_a_foreign_tar_names_the_file_and_what_is_missing(root, capsys, command):
-    args = {"stats": ["stats"], "latents": ["latents", "--encoder", "vjepa2_1_tiny", "--device", "cpu"]}[command]
+def test_a_foreign_tar_names_the_file_and_what_is_missing(root, capsys, command, tmp_path):
+    config = write_model_config(tmp_path / "model.yaml", encoder="vjepa2_1_tiny")
+    args = {"stats": ["stats"], "latents": ["latents", "--config", str(config), "--device", "cpu"]}[command]
     shard = root / "shards" / "episodes-000003.tar"
     write_foreign_tar(shard)
     relist_shard(root, "shards/episodes-000003.tar")

@@ -17,12 +17,12 @@ import pytest
 from data_prep.latents import Ranks, write_latents
 from data_prep.libero_hdf5 import LiberoHDF5Source
 from data_prep.shards import write_dataset
-from data_prep.testing import write_libero_hdf5
+from data_prep.testing import write_libero_hdf5, write_model_config
 from vjepa_wam.data.samples import SampleSpec
 
 REPO = Path(__file__).resolve().parents[2]
 SPEC = dict(chunk=4, decision_stride=1)
-CLI = ["latents", "--encoder", "vjepa2_1_tiny", "--device", "cpu", "--chunk", "4", "--stride", "1", "--batch-size", "3"]
+CLI = ["latents", "--device", "cpu", "--stride", "1", "--batch-size", "3"]
 
 
 def test_ranks_share_the_shards_disjointly_and_completely():
@@ -36,8 +36,9 @@ def _files(directory: Path) -> dict[str, bytes]:
 
 
 def _torchrun(root: Path) -> subprocess.Popen:
+    config = write_model_config(root.parent / "model.yaml", encoder="vjepa2_1_tiny", chunk=SPEC["chunk"])
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-           "-m", "data_prep.cli", *CLI, "--root", str(root)]
+           "-m", "data_prep.cli", *CLI, "--root", str(root), "--config", str(config)]
     env = {**os.environ, "PYTHONPATH": str(REPO), "HF_HUB_OFFLINE": "1"}
     return subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

@@ -117,7 +117,7 @@ def test_latents_manifest_resume_and_precisions(root):
 
 
 def test_lerobot_v30_end_to_end_to_batches_in_both_modes(tmp_path):
-    from data_prep.testing import LeRobotSpec, write_lerobot_dataset
+    from data_prep.testing import LeRobotSpec, write_lerobot_dataset, write_model_config
     from vjepa_wam import constants as K
     from vjepa_wam.data.datamodules import JointDataModule
 
@@ -126,27 +126,12 @@ def test_lerobot_v30_end_to_end_to_batches_in_both_modes(tmp_path):
     assert main(["lerobot", "--src", str(src), "--out", root, "--preset", "libero", "--shard-size", "1"]) == 0
     assert main(["stats", "--root", root]) == 0
     assert main(["text", "--root", root, "--text-encoder", "tiny_text", "--device", "cpu"]) == 0
-    assert (
-        main(
-            [
-                "latents",
-                "--root",
-                root,
-                "--encoder",
-                "vjepa2_1_tiny",
-                "--stride",
-                "2",
-                "--chunk",
-                "4",
-                "--device",
-                "cpu",
-            ]
-        )
-        == 0
-    )
+    wam = WAMConfig(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=4)
+    config = write_model_config(tmp_path / "model.yaml", **wam.to_dict())  # the run's model: the cache follows it
+    assert main(["latents", "--root", root, "--config", str(config), "--stride", "2", "--device", "cpu"]) == 0
     kwargs = {
         "root": root,
-        "wam": WAMConfig(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=4),
+        "wam": wam,
         "decision_stride": 2,
         "batch_size": 3,
         "num_workers": 0,

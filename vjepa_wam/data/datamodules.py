@@ -150,7 +150,8 @@ class WAMDataModule(L.LightningDataModule):
         self.wam = as_wam_config(wam, "data.init_args.wam")
         self.latents, self.precision = latents, precision
         self.spec = SampleSpec(
-            tuple(clip_offsets), context_frames, self.wam.chunk if with_actions else 0, decision_stride, action_stride
+            tuple(clip_offsets), context_frames, chunk=self.wam.chunk if with_actions else 0,
+            decision_stride=decision_stride, action_stride=action_stride,
         )
         self.batch_size, self.global_batch_size = batch_size, global_batch_size
         self.num_workers, self.shuffle_buffer, self.seed = num_workers, shuffle_buffer, K.run_seed(seed)

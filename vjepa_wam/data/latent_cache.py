@@ -121,7 +121,8 @@ def load_latent_manifest(directory: str | Path) -> dict:
     path = Path(directory) / "manifest.json"
     if not path.is_file():
         raise FileNotFoundError(
-            f"{path} not found: build the cache with `vjepa-wam-prep latents --root <root> --encoder ...`"
+            f"{path} not found: build the cache with `vjepa-wam-prep latents --root <root> --config "
+            "<this run's config>`"
         )
     manifest = read_json(path)
     check_shard_entries(manifest, path, LATENT_FORMAT, "samples")
@@ -136,9 +137,9 @@ def check_encoder_identity(manifest: dict, directory: str | Path, expected: dict
     if any(found.get(k) != expected.get(k) for k in compared):
         raise ValueError(
             f"latent cache {directory} was built by encoder { ({k: found.get(k) for k in shown}) }, but the model uses "
-            f"{ ({k: expected.get(k) for k in shown}) }: rebuild it with `vjepa-wam-prep latents --encoder "
-            f"{expected.get('name')} --weights ...`, or set model.init_args.wam.encoder / encoder_weights to the "
-            "cached ones"
+            f"{ ({k: expected.get(k) for k in shown}) }: rebuild it with `vjepa-wam-prep latents --config "
+            f"<this run's config>` (encoder {expected.get('name')!r} and its weights), or set "
+            "model.init_args.wam.encoder / encoder_weights to the cached ones"
         )
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -54,7 +54,7 @@ class SampleSpec:
 
     clip_offsets: tuple[int, ...] = CLIP_OFFSETS_LIBERO
     context_frames: int = 2
-    chunk: int = 32
+    chunk: int = field(kw_only=True)  # the model's (WAMConfig.chunk), given by every caller
     decision_stride: int = 1
     action_stride: int = 1
 

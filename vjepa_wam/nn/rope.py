@@ -60,7 +60,7 @@ def apply_rope_3d(x_BhNd: torch.Tensor, coords_N3: torch.Tensor, pairing: str = 
 
 
 def grid_coords(
-    tubelets: range | list[int], views: int, grid: tuple[int, int], canonical_grid: int | None = 16
+    tubelets: range | list[int], views: int, grid: tuple[int, int], canonical_grid: int | None
 ) -> torch.Tensor:
     """Coordinates (tubelet, row, column) of tokens ordered (tubelet, view, row, column): (N, 3).
 
