@@ -11,6 +11,7 @@ naming the field and the file.
 
 from __future__ import annotations
 
+import importlib
 import pathlib
 import pickle
 import re
@@ -24,15 +25,24 @@ CKPT_KEY = "vjepa_wam"  # the entry the training stages write (``vjepa_wam.modul
 ZIP_MAGIC = b"PK\x03\x04"
 
 
-def allowed_globals() -> list:
-    """Classes a checkpoint's hyper-parameters may hold when a stage module was built in Python."""
-    from vjepa_wam.control.config import ControlConfig, OneEuroConfig
-    from vjepa_wam.models.action_expert import ActionExpertConfig
-    from vjepa_wam.models.config import WAMConfig
-    from vjepa_wam.models.predictor import PredictorConfig
+#: the classes a checkpoint's hyper-parameters may hold (a stage module built in Python keeps its config objects)
+_ALLOWED: set[type] = {pathlib.PosixPath, pathlib.WindowsPath}
+#: the modules that define checkpointed config classes; each calls :func:`allow` at import.  Imported by name before
+#: a read, so a checkpoint read first in a process (``vjepa-wam serve``, ``vjepa-wam-prep latents --ckpt``) finds
+#: them allowed; this module itself imports nothing above it.
+CONFIG_MODULES = ("vjepa_wam.models.config", "vjepa_wam.control.config")
 
-    return [WAMConfig, PredictorConfig, ActionExpertConfig, ControlConfig, OneEuroConfig, pathlib.PosixPath,
-            pathlib.WindowsPath]
+
+def allow(*classes: type) -> None:
+    """Registers ``classes`` as loadable from a checkpoint (called by the module that defines them)."""
+    _ALLOWED.update(classes)
+
+
+def allowed_globals() -> list[type]:
+    """Classes a checkpoint's hyper-parameters may hold, once their modules are imported (sorted by name)."""
+    for module in CONFIG_MODULES:
+        importlib.import_module(module)
+    return sorted(_ALLOWED, key=lambda c: f"{c.__module__}.{c.__qualname__}")
 
 
 def allow_config_classes() -> None:

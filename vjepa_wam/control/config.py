@@ -28,6 +28,7 @@ from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
 
+from vjepa_wam.checkpoint_file import allow
 from vjepa_wam.settings import Nested, OneOf, Range, Setting, check_settings
 
 Mode = Literal["sync", "sync_te", "async", "async_te", "rtc"]
@@ -161,3 +162,6 @@ class ActionPrefix:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ActionPrefix:
         return cls(np.asarray(data["actions"]), int(data["frozen_steps"]), float(data["max_guidance"]))
+
+
+allow(ControlConfig, OneEuroConfig)  # a stage module's hyper-parameters may hold them in checkpoints

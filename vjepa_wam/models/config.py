@@ -19,6 +19,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from vjepa_wam.checkpoint_file import allow
 from vjepa_wam.models.action_expert import ActionExpertConfig
 from vjepa_wam.models.predictor import FuturePredictor, PredictorConfig, TokenGeometry
 from vjepa_wam.models.wam import WorldActionModel
@@ -177,3 +178,6 @@ def _strict_fields(cls: type, data: Any, source: str) -> None:
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))
     if unknown or missing:
         raise ValueError(f"{source}: unknown fields {unknown}, missing fields {missing} (of {cls.__name__})")
+
+
+allow(WAMConfig, PredictorConfig, ActionExpertConfig)  # a stage module's hyper-parameters hold them in checkpoints
