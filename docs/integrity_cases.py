@@ -36,6 +36,7 @@ from data_prep.testing import (
     write_foreign_tar,
     write_lerobot_dataset,
     write_libero_hdf5,
+    write_model_config,
 )
 
 DOC = Path(__file__).with_name("integrity.md")
@@ -101,7 +102,8 @@ class Cases:
     def bit_flip_latents(self):
         root = self.fresh_root("flip_latents")
         flip_bit(root / "shards" / "episodes-000001.tar", 0.7)
-        argv = ["latents", "--root", str(root), "--encoder", "vjepa2_1_tiny", "--device", "cpu", "--chunk", "4"]
+        config = write_model_config(self.tmp / "model.yaml", encoder="vjepa2_1_tiny", chunk=4)
+        argv = ["latents", "--root", str(root), "--config", str(config), "--device", "cpu"]
         return "A bit flipped in an episode shard", "`vjepa-wam-prep latents`", run_prep(argv)
 
     def foreign_tar(self):
