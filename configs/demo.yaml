@@ -29,7 +29,7 @@ trainer:
     - class_path: vjepa_wam.callbacks.RolloutEvaluation
       init_args:
         suite: demo
-        episodes_per_task: 12          # 2 instructions x 12 = 24 episodes
+        episodes_per_task: 24          # 2 instructions x 24 = 48 episodes (standard error about 0.05 at 0.85)
         env_kwargs: {exec_steps: 4}    # replan every 4 of the 16 predicted steps
         num_workers: 2
         video_episodes: 2

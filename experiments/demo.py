@@ -15,7 +15,7 @@ instead (``make demo-shift``): the unshifted episodes and the same scenes under 
 distribution shift at three levels (``vjepa_wam.sim.shift``; 4 episodes per instruction and level by default), written
 to ``eval_shift.json`` with a ``shift`` table (per category and level, pooled, next to the unshifted rate).
 
-    python -m experiments.demo [--blind] [--shift] [--episodes 450] [--max-steps 2800] [--eval-episodes 12]
+    python -m experiments.demo [--blind] [--shift] [--episodes 450] [--max-steps 2800] [--eval-episodes 24]
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from vjepa_wam.io import write_json_atomic
 REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"
 WAM = wam_of_configs([DEMO_CONFIG])  # the model's settings, read from configs/demo.yaml (declared there only)
-ENCODER, TEXT_ENCODER, CHUNK = WAM.encoder, WAM.text_encoder, str(WAM.chunk)
+ENCODER = WAM.encoder
 CLIP_OFFSETS = ("-4", "0", "4", "8", "12", "16")
 EPISODES = 450  # expert demonstrations: 225 scenes, each with both instructions
 EXPERT_NOISE = "0.3"  # DART-style perturbation of the executed actions (the labels stay the expert's)

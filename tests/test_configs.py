@@ -69,7 +69,7 @@ def test_make_demo_caches_the_latents_of_the_demo_configs_encoder():
 
     cfg = yaml.safe_load((REPO / "configs/demo.yaml").read_text())
     wam = cfg["model"]["init_args"]["wam"]
-    assert (wam["encoder"], int(wam["chunk"])) == (demo.ENCODER, int(demo.CHUNK))
+    assert (wam["encoder"], int(wam["chunk"])) == (demo.ENCODER, demo.WAM.chunk)
     assert "wam" not in cfg["data"]["init_args"]
 
 

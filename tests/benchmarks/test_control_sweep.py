@@ -12,7 +12,7 @@ from benchmarks import control as sweep
 
 def test_control_sweep_reads_the_demo_recipes_rollout_protocol():
     protocol = sweep.rollout_protocol(sweep.REPO / "configs" / "demo.yaml")
-    assert protocol["suite"] == "demo" and protocol["episodes_per_task"] == 12
+    assert protocol["suite"] == "demo" and protocol["episodes_per_task"] == 24
     assert protocol["env_kwargs"] == {"exec_steps": 4} and protocol["control"]["mode"] == "sync_te"
 
 
