@@ -76,7 +76,8 @@ def prepare_data(data_root: Path, raw: Path, episodes: int, log: list[dict], enc
     else:
         run([sys.executable, "-m", "experiments.demo_gen", "--out", str(raw), "--episodes", str(episodes),
              "--workers", "2", "--noise", EXPERT_NOISE], log)
-    wam = {"encoder": encoder} | ({} if image_size is None else {"image_size": image_size})
+    wanted = {"encoder": encoder} | ({} if image_size is None else {"image_size": image_size})
+    wam = {k: v for k, v in wanted.items() if getattr(WAM, k) != v}  # only what differs from configs/demo.yaml
     convert_and_encode(data_root, raw, log, ("agentview_rgb",), CLIP_OFFSETS, wam=wam)
 
 

@@ -158,6 +158,21 @@ def _checkpoint_stage(path: str) -> str | None:
     return read_checkpoint(path, "--ckpt_path")[CKPT_KEY]["stage"]
 
 
+def check_checkpoint_layout(path: str, checkpoint: dict) -> None:
+    """Refuse a checkpoint (``checkpoint``, read from ``path``) whose hyper-parameters hold the model's settings flat
+    (written before ``model.init_args.wam``): Lightning would re-apply them as arguments the stage module no longer
+    takes."""
+    hparams = checkpoint.get("hyper_parameters") or {}
+    flat = [k for k in wam_fields() if k in hparams]
+    if flat and "wam" not in hparams:
+        raise ValueError(
+            f"--ckpt_path {path}: written by an older vjepa_wam, whose checkpoints hold the model's settings flat "
+            f"({', '.join(flat[:4])}{', ...' if len(flat) > 4 else ''}); this version keeps them in "
+            "model.init_args.wam and cannot resume or validate it. Evaluate it with the version that wrote it, or "
+            "train anew with this one."
+        )
+
+
 def _flag_value(args: list[str], i: int) -> tuple[str, str | None]:
     """(flag name, value) of ``args[i]`` in ``--name value`` or ``--name=value`` form."""
     name, eq, inline = args[i].partition("=")
@@ -271,10 +286,12 @@ def _make_cli_class():
                 return
             from jsonargparse._util import import_object
 
-            model_cls = import_object(self.config[sub].model.class_path)
-            if _checkpoint_stage(ckpt) == getattr(model_cls, "stage", None):
-                from vjepa_wam.checkpoint_file import allow_config_classes
+            from vjepa_wam.checkpoint_file import allow_config_classes, read_checkpoint
 
+            model_cls = import_object(self.config[sub].model.class_path)
+            checkpoint = read_checkpoint(ckpt, "--ckpt_path")
+            if checkpoint[CKPT_KEY]["stage"] == getattr(model_cls, "stage", None):
+                check_checkpoint_layout(ckpt, checkpoint)
                 allow_config_classes()  # Lightning reads it with weights_only
                 super()._parse_ckpt_path()
 
