@@ -13,6 +13,7 @@ Writes benchmarks/results/encoders_cpu.json.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -26,6 +27,7 @@ from benchmarks.common import machine, write_json  # noqa: E402
 from vjepa_wam.encoders import build_encoder, encoder_entry, parameter_count, tiny_encoders  # noqa: E402
 
 CLIP = {"batch": 4, "views": 2, "frames": 10, "side": 64}
+CONTEXT_TUBELETS = 1  # of the clip's 5 tubelets (10 frames), 1 is context: the recipe's split
 
 
 def _clips_per_s(fn, clip: torch.Tensor, repeats: int) -> tuple[float, float]:
@@ -47,17 +49,19 @@ def run(repeats: int) -> dict:
     clip = clip.to(torch.uint8)
     encoders = {n: build_encoder(n) for n in tiny_encoders()}
     for enc in encoders.values():  # one untimed pass over all: lazy library and thread-pool start-up
-        enc.encode_targets(clip)
+        enc.encode_targets(clip, CONTEXT_TUBELETS)
     results, load_before = {}, os.getloadavg()[0]
     for name, enc in encoders.items():
-        ctx_median, ctx_best = _clips_per_s(enc.encode_context, clip, repeats)
-        tgt_median, tgt_best = _clips_per_s(enc.encode_targets, clip, repeats)
+        context = functools.partial(enc.encode_context, context_tubelets=CONTEXT_TUBELETS)
+        targets = functools.partial(enc.encode_targets, context_tubelets=CONTEXT_TUBELETS)
+        ctx_median, ctx_best = _clips_per_s(context, clip, repeats)
+        tgt_median, tgt_best = _clips_per_s(targets, clip, repeats)
         results[name] = {
             "family": encoder_entry(name).family,
             "params": parameter_count(enc),
             "dim": enc.contract.dim,
-            "context_tokens": enc.encode_context(clip).shape[1],
-            "target_tokens": enc.encode_targets(clip).shape[1],
+            "context_tokens": enc.encode_context(clip, CONTEXT_TUBELETS).shape[1],
+            "target_tokens": enc.encode_targets(clip, CONTEXT_TUBELETS).shape[1],
             "encode_context_clips_per_s": ctx_median,
             "encode_targets_clips_per_s": tgt_median,
             "encode_context_clips_per_s_best": ctx_best,

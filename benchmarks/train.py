@@ -136,8 +136,8 @@ def make_step(model: WorldActionModel, encoder, amp: bool, device: str):
             if K.VIDEO in batch:
                 batch = dict(batch)
                 video = batch.pop(K.VIDEO)
-                batch[K.CONTEXT_LATENTS] = encoder.encode_context(video)
-                batch[K.TARGET_LATENTS] = encoder.encode_targets(video)
+                batch[K.CONTEXT_LATENTS] = encoder.encode_context(video, model.geometry.context_tubelets)
+                batch[K.TARGET_LATENTS] = encoder.encode_targets(video, model.geometry.context_tubelets)
             loss = model.loss(batch).total
         opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -146,7 +146,8 @@ def test_with_tiny_encoder_matches_reference(wam_factory, inputs_factory):
     r = encoder.contract.resolution
     video = torch.randint(0, 256, (2, 2, 2, 3, r, r), generator=torch.Generator().manual_seed(5), dtype=torch.uint8)
     pixels = encoder.preprocess(video)
-    torch.testing.assert_close(encode_context_pixels(encoder, pixels, 2), encoder.encode_context(video), atol=0, rtol=0)
+    context = encoder.encode_context(video, 1)
+    torch.testing.assert_close(encode_context_pixels(encoder, pixels, 2), context, atol=0, rtol=0)
     expected = reference(model, x, encoder=encoder, inputs=pixels)
     torch.testing.assert_close(fast(model, x, encoder=encoder, inputs=pixels), expected, atol=1e-5, rtol=1e-5)
     bf16 = fast(model, x, encoder=encoder, inputs=pixels, dtype="bfloat16")

@@ -31,7 +31,7 @@ def test_all_tiny_families_share_the_grid_and_token_counts(encoders, clip):
     counts = set()
     for name, enc in encoders.items():
         hw = enc.contract.grid[0] * enc.contract.grid[1]
-        ctx, tgt = enc.encode_context(clip), enc.encode_targets(clip)
+        ctx, tgt = enc.encode_context(clip, 1), enc.encode_targets(clip, 1)
         assert ctx.shape == (b, v * hw, enc.contract.dim), name
         assert tgt.shape == (b, (TUBELETS - 1) * v * hw, enc.contract.dim), name
         assert ctx.dtype == tgt.dtype == torch.float32
@@ -44,11 +44,11 @@ def test_future_pixels_never_reach_context_but_change_targets(encoders, clip, na
     enc = encoders[name]
     future = clip.clone()
     future[:, :, 2:] = 255 - future[:, :, 2:]
-    torch.testing.assert_close(enc.encode_context(future), enc.encode_context(clip), rtol=0, atol=0)
-    assert not torch.allclose(enc.encode_targets(future), enc.encode_targets(clip), atol=1e-4)
+    torch.testing.assert_close(enc.encode_context(future, 1), enc.encode_context(clip, 1), rtol=0, atol=0)
+    assert not torch.allclose(enc.encode_targets(future, 1), enc.encode_targets(clip, 1), atol=1e-4)
     current = clip.clone()
     current[:, :, 1] = 255 - current[:, :, 1]  # the observed frame t (fed by every family)
-    assert not torch.allclose(enc.encode_context(current), enc.encode_context(clip), atol=1e-4)
+    assert not torch.allclose(enc.encode_context(current, 1), enc.encode_context(clip, 1), atol=1e-4)
 
 
 @pytest.mark.parametrize("name", TINY)
@@ -64,7 +64,7 @@ def test_two_context_tubelets_keep_the_third_tubelet_out(encoders, clip, name):
 
 @pytest.mark.parametrize("name", TINY)
 def test_targets_are_layer_normed_per_token(encoders, clip, name):
-    tgt = encoders[name].encode_targets(clip)
+    tgt = encoders[name].encode_targets(clip, 1)
     torch.testing.assert_close(tgt.mean(-1), torch.zeros(tgt.shape[:2]), atol=1e-4, rtol=0)
     torch.testing.assert_close(tgt.var(-1, unbiased=False), torch.ones(tgt.shape[:2]), atol=2e-2, rtol=0)
 
@@ -73,12 +73,12 @@ def test_targets_are_layer_normed_per_token(encoders, clip, name):
 def test_views_are_encoded_independently_in_tubelet_view_row_column_order(encoders, clip, name):
     enc = encoders[name]
     hw = enc.contract.grid[0] * enc.contract.grid[1]
-    both = enc.encode_targets(clip).unflatten(1, (TUBELETS - 1, 2, hw))  # (B, P, V, hw, D)
+    both = enc.encode_targets(clip, 1).unflatten(1, (TUBELETS - 1, 2, hw))  # (B, P, V, hw, D)
     for view in range(2):
-        alone = enc.encode_targets(clip[:, view : view + 1]).unflatten(1, (TUBELETS - 1, 1, hw))
+        alone = enc.encode_targets(clip[:, view : view + 1], 1).unflatten(1, (TUBELETS - 1, 1, hw))
         torch.testing.assert_close(both[:, :, view], alone[:, :, 0], atol=1e-5, rtol=1e-4)
-    ctx = enc.encode_context(clip).unflatten(1, (2, hw))
-    swapped = enc.encode_context(clip.flip(1)).unflatten(1, (2, hw))
+    ctx = enc.encode_context(clip, 1).unflatten(1, (2, hw))
+    swapped = enc.encode_context(clip.flip(1), 1).unflatten(1, (2, hw))
     torch.testing.assert_close(swapped.flip(1), ctx, atol=1e-5, rtol=1e-4)
 
 
@@ -89,10 +89,10 @@ def test_frozen_and_any_input_resolution(encoders, name):
     enc.train()
     assert not enc.training and not any(m.training for m in enc.modules())
     small, large = tiny_clip(1, 1, 4, side=40), tiny_clip(1, 1, 4, side=96)
-    out_small, out_large = enc.encode_targets(small), enc.encode_targets(large)
+    out_small, out_large = enc.encode_targets(small, 1), enc.encode_targets(large, 1)
     assert out_small.shape == out_large.shape and out_small.grad_fn is None
     with pytest.raises(ValueError, match="multiple of the tubelet size"):
-        enc.encode_context(tiny_clip(1, 1, 5))
+        enc.encode_context(tiny_clip(1, 1, 5), 1)
 
 
 def test_preprocess_applies_the_contract(encoders):

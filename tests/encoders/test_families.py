@@ -42,8 +42,8 @@ def hf_pair():
 def test_vjepa2_native_matches_transformers_on_converted_weights(hf_pair):
     native, hf = hf_pair
     clip = tiny_clip(2, 2, 10)
-    torch.testing.assert_close(native.encode_targets(clip), hf.encode_targets(clip), atol=2e-5, rtol=1e-4)
-    torch.testing.assert_close(native.encode_context(clip), hf.encode_context(clip), atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(native.encode_targets(clip, 1), hf.encode_targets(clip, 1), atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(native.encode_context(clip, 1), hf.encode_context(clip, 1), atol=2e-5, rtol=1e-4)
 
 
 def test_vjepa2_hf_layers_match_the_full_transformers_encoder(hf_pair):
@@ -134,7 +134,7 @@ def test_dino_context_is_the_backbone_on_the_later_frame_without_prefix_tokens(n
     frame = enc.preprocess(clip)[:, :, 0]  # later frame of tubelet 0
     ref = enc.backbone.forward_features(frame)[:, enc.contract.prefix_tokens :]
     assert enc.backbone.num_prefix_tokens == encoder_entry(name).contract.prefix_tokens
-    torch.testing.assert_close(enc.encode_context(clip), ref, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(enc.encode_context(clip, 1), ref, atol=1e-5, rtol=1e-4)
 
 
 def test_wan_context_is_the_normalized_posterior_mean_of_the_later_frame():
@@ -147,12 +147,12 @@ def test_wan_context_is_the_normalized_posterior_mean_of_the_later_frame():
     ref = (mean - torch.tensor(cfg.latents_mean).view(1, z, 1, 1, 1)) / torch.tensor(cfg.latents_std).view(
         1, z, 1, 1, 1
     )
-    torch.testing.assert_close(enc.encode_context(clip), ref.flatten(2).transpose(1, 2), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(enc.encode_context(clip, 1), ref.flatten(2).transpose(1, 2), atol=1e-5, rtol=1e-4)
     assert enc.vae.decoder is None  # only the encoder path is kept (and counted)
 
 
 def test_internvideo2_positions_cover_at_most_the_pretrained_frames():
     enc = build_encoder("internvideo2_tiny")
-    assert enc.encode_targets(tiny_clip(1, 1, 16)).shape[1] == 7 * 64  # 8 tubelets = 8 position frames
+    assert enc.encode_targets(tiny_clip(1, 1, 16), 1).shape[1] == 7 * 64  # 8 tubelets = 8 position frames
     with pytest.raises(ValueError, match="positions for 8 frames"):
-        enc.encode_targets(tiny_clip(1, 1, 18))
+        enc.encode_targets(tiny_clip(1, 1, 18), 1)

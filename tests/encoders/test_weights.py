@@ -219,10 +219,10 @@ def test_round_trip_in_the_official_layout(tmp_path, clip, fmt):
     expected, state, write = spec.make()
     loaded = build_encoder(spec.encoder, weights=str(write(tmp_path, state)))
     assert type(loaded) is type(expected) and loaded.weights is not None
-    torch.testing.assert_close(loaded.encode_targets(clip), expected.encode_targets(clip), atol=1e-5, rtol=1e-4)
-    torch.testing.assert_close(loaded.encode_context(clip), expected.encode_context(clip), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(loaded.encode_targets(clip, 1), expected.encode_targets(clip, 1), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(loaded.encode_context(clip, 1), expected.encode_context(clip, 1), atol=1e-5, rtol=1e-4)
     seeded = build_encoder(spec.encoder)  # the loaded weights are not the seeded init
-    assert not torch.allclose(seeded.encode_context(clip).float(), loaded.encode_context(clip), atol=1e-3)
+    assert not torch.allclose(seeded.encode_context(clip, 1).float(), loaded.encode_context(clip, 1), atol=1e-3)
 
 
 def _corrupt(state: State, key: str, op: str) -> State:

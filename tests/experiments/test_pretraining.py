@@ -88,7 +88,7 @@ def test_each_objective_trains_its_encoder_and_exports_what_the_registry_loads(k
     fresh = build_encoder(encoder)
     load_weights(fresh, path)
     clip = batch["video"][:2, None, :2]
-    torch.testing.assert_close(fresh.encode_context(clip), exported.encode_context(clip))
+    torch.testing.assert_close(fresh.encode_context(clip, 1), exported.encode_context(clip, 1))
 
 
 def test_the_jepa_variants_follow_their_architectures():
@@ -193,7 +193,7 @@ def test_every_shipped_encoder_loads_checked_and_differs_from_its_twin(name):
     assert recipe["probe"] and recipe["random_twin_probe"] and recipe["steps"] > 0
     trained, twin = build_encoder(name), build_encoder(recipe["base"])
     clip = torch.randint(0, 256, (1, 1, 2, 3, 64, 64), dtype=torch.uint8)
-    assert not torch.allclose(trained.encode_context(clip), twin.encode_context(clip))
+    assert not torch.allclose(trained.encode_context(clip, 1), twin.encode_context(clip, 1))
 
 
 def test_the_dino_image_token_depends_on_the_image_at_the_registry_init():

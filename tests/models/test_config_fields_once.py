@@ -52,8 +52,6 @@ ALLOWED: dict[tuple[str, str], str] = {
     ("data_prep/testing.py", "state_dim"): "the widths a fixture LeRobot dataset is written with",
     ("data_prep/testing.py", "action_dim"): "the widths a fixture LeRobot dataset is written with",
     ("experiments/demo.py", "encoder"): "read, not declared: ENCODER is configs/demo.yaml's (wam_of_configs)",
-    ("vjepa_wam/encoders/base.py", "context_tubelets"): "the encoder call's split point, one tubelet in the paper; "
-    "every stage passes WAMConfig.context_tubelets",
 }
 
 

@@ -134,7 +134,7 @@ class FrozenEncoder(nn.Module, abc.ABC):
         return x.transpose(1, 2).flatten(1, 3)
 
     @torch.no_grad()
-    def encode_context(self, video_BVTCHW: torch.Tensor, context_tubelets: int = 1) -> torch.Tensor:
+    def encode_context(self, video_BVTCHW: torch.Tensor, context_tubelets: int) -> torch.Tensor:
         """Context latents (B, Nc, D): only the first ``context_tubelets`` reach the transformer."""
         b, v = video_BVTCHW.shape[:2]
         tokens = self.embed(self.preprocess(video_BVTCHW))
@@ -142,7 +142,7 @@ class FrozenEncoder(nn.Module, abc.ABC):
         return self._reorder(self.blocks_forward(kept, range(context_tubelets)), b, v)
 
     @torch.no_grad()
-    def encode_targets(self, video_BVTCHW: torch.Tensor, context_tubelets: int = 1) -> torch.Tensor:
+    def encode_targets(self, video_BVTCHW: torch.Tensor, context_tubelets: int) -> torch.Tensor:
         """Target latents (B, Nf, D): whole clip, per-token LayerNorm (no affine), future positions."""
         b, v = video_BVTCHW.shape[:2]
         tokens = self.embed(self.preprocess(video_BVTCHW))
