@@ -31,13 +31,19 @@ torch.set_num_threads(1)
 @pytest.fixture(scope="session")
 def client_python(request) -> Path:
     """openpi-client 0.1.2's numpy < 2 environment, built by ``make client-venv`` (kept in pytest's cache)."""
+    import fcntl
+
     venv = request.config.cache.mkdir("client_venv_openpi_0_1_2")
     python = venv / "bin" / "python"
-    if python.exists() and subprocess.run([python, "-c", "import openpi_client, msgpack, websockets"]).returncode == 0:
-        return python
-    repo = Path(__file__).resolve().parents[1]
-    build = subprocess.run(["make", "-C", str(repo), "client-venv", f"CLIENT_VENV={venv}"], capture_output=True,
-                           text=True)
-    if build.returncode != 0:
-        pytest.fail(f"`make client-venv` failed (it needs `python3 -m venv` and PyPI): {build.stderr[-2000:]}")
+    # one build for all test processes: a second one waits on the lock, then finds the venv ready
+    with open(venv.parent / "client_venv_openpi_0_1_2.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        probe = [python, "-c", "import openpi_client.websocket_client_policy, msgpack, websockets"]
+        if python.exists() and subprocess.run(probe).returncode == 0:
+            return python
+        repo = Path(__file__).resolve().parents[1]
+        build = subprocess.run(["make", "-C", str(repo), "client-venv", f"CLIENT_VENV={venv}"], capture_output=True,
+                               text=True)
+        if build.returncode != 0:
+            pytest.fail(f"`make client-venv` failed (it needs `python3 -m venv` and PyPI): {build.stderr[-2000:]}")
     return python

@@ -17,17 +17,10 @@ CLIENT_SCRIPT = Path(__file__).with_name("openpi_client_script.py")
 
 
 @pytest.fixture(scope="session")
-def openpi_python(request) -> Path:
+def openpi_python(client_python) -> Path:
     """An interpreter with openpi-client 0.1.2 (it pins numpy < 2 and imports typing_extensions without declaring
-    it, so it gets its own venv), built once and kept in pytest's cache."""
-    venv = request.config.cache.mkdir("openpi_client_0_1_2")
-    python = venv / "bin" / "python"
-    probe = [python, "-c", "import openpi_client.websocket_client_policy"]
-    if python.exists() and subprocess.run(probe).returncode == 0:
-        return python
-    subprocess.run(["python3", "-m", "venv", "--clear", str(venv)], check=True)
-    subprocess.run([python, "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True)
-    return python
+    it, so it gets its own venv): the one ``make client-venv`` builds (tests/conftest.py)."""
+    return client_python
 
 
 def test_openpi_client_gets_actions_errors_and_batches(tiny_checkpoint, openpi_python, serving):
