@@ -7,7 +7,7 @@ import os
 import platform
 from pathlib import Path
 
-from vjepa_wam.io import write_json_atomic
+from vjepa_wam.core.io import write_json_atomic
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -34,7 +34,7 @@ import yaml
 
 from benchmarks.common import RESULTS, machine, write_json
 from vjepa_wam.control import ControlConfig
-from vjepa_wam.io import write_text_atomic
+from vjepa_wam.core.io import write_text_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 DOCS = REPO / "docs" / "control.md"

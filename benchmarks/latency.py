@@ -47,7 +47,7 @@ from benchmarks.flops import (
 )
 from benchmarks.setup import CONFIGS, CPU, REFERENCE, build_setup
 from vjepa_wam.models.inference import DTYPES, FastPolicyCore, InferenceOptions
-from vjepa_wam.io import write_text_atomic
+from vjepa_wam.core.io import write_text_atomic
 
 
 @dataclass(frozen=True)

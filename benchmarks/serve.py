@@ -38,7 +38,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
-from vjepa_wam.io import atomic_path, write_text_atomic  # noqa: E402
+from vjepa_wam.core.io import atomic_path, write_text_atomic  # noqa: E402
 from vjepa_wam.policy import WAMPolicy  # noqa: E402
 from vjepa_wam.serve.protocol import packb, unpackb  # noqa: E402
 from vjepa_wam.policy.request import PolicyRequest, WireKeys  # noqa: E402

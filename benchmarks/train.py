@@ -36,7 +36,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json
 from benchmarks.flops import count_flops, device_peak_tflops, device_slug, measure_cpu_peak_tflops
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.cli import wam_of_configs
 from vjepa_wam.models import ActionExpertConfig, PredictorConfig, WorldActionModel
 from vjepa_wam.models.config import WAMConfig

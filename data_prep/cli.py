@@ -94,7 +94,7 @@ def _text(args: argparse.Namespace) -> None:
 def latents_model_config(configs: Sequence[str] | None, ckpt: str | None):
     """The :class:`~vjepa_wam.models.config.WAMConfig` the latents follow: the training config files' (merged, later
     wins) or the one a checkpoint records; exactly one of the two."""
-    from vjepa_wam.checkpoint_file import CKPT_KEY, read_checkpoint
+    from vjepa_wam.core.checkpoint_file import CKPT_KEY, read_checkpoint
     from vjepa_wam.cli import wam_of_configs
     from vjepa_wam.models.config import WAMConfig
 

@@ -45,7 +45,7 @@ from vjepa_wam.data.shards import (
     sha256_file,
     write_tar_atomic,
 )
-from vjepa_wam.io import read_json, write_json_atomic
+from vjepa_wam.core.io import read_json, write_json_atomic
 
 SHARD_PATTERN = "latents-{:06d}.tar"
 

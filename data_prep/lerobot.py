@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep.shards import EpisodeError, FileHashes, measured_fps, validate_episode
-from vjepa_wam.io import read_json
+from vjepa_wam.core.io import read_json
 from vjepa_wam.data.shards import Episode, check_view_name, sanitize_key
 
 IMAGE_PREFIX = "observation.images."

@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.io import atomic_path, write_json_atomic
+from vjepa_wam.core.io import atomic_path, write_json_atomic
 
 CAP_INDEX = 5  # create_dataset.py: the first 5 played-back steps are not stored
 POS_SCALE = 0.05  # OSC_POSE output_max for translation (m per unit action), LIBERO's controller config

@@ -25,7 +25,7 @@ from vjepa_wam.data.shards import (
     load_manifest,
     npy_load,
 )
-from vjepa_wam.io import write_json_atomic
+from vjepa_wam.core.io import write_json_atomic
 
 STATS_FILE = "stats.json"
 

@@ -36,8 +36,8 @@ from data_prep.latents import write_latents
 from data_prep.text import write_text_cache
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.datamodules import WAMDataModule
-from vjepa_wam.io import atomic_path, save_torch_atomic, write_bytes_atomic, write_text_atomic, write_video
-from vjepa_wam.settings import POSITIVE_INT, check_settings
+from vjepa_wam.core.io import atomic_path, save_torch_atomic, write_bytes_atomic, write_text_atomic, write_video
+from vjepa_wam.core.settings import POSITIVE_INT, check_settings
 
 # codec -> (PyAV encoder, pixel format, encoder options)
 VIDEO_CODECS = {
@@ -495,7 +495,7 @@ def write_foreign_tar(path: str | Path) -> None:
 
 def relist_shard(root: str | Path, shard_path: str) -> None:
     """Rewrites the manifest's sha256 and size of one shard, so that a foreign tar is listed as if it were it."""
-    from vjepa_wam.io import sha256_file
+    from vjepa_wam.core.io import sha256_file
 
     root = Path(root)
     manifest = json.loads((root / "manifest.json").read_text())

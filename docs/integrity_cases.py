@@ -176,7 +176,7 @@ class Cases:
     def checkpoints(self):
         import torch
 
-        from vjepa_wam.checkpoint_file import read_checkpoint
+        from vjepa_wam.core.checkpoint_file import read_checkpoint
 
         (self.tmp / "notes.ckpt").write_text("step 400: loss 0.3\n")
         good = self.tmp / "good.ckpt"
@@ -293,7 +293,7 @@ def main() -> None:
         return
     doc = DOC.read_text()
     start, end = doc.index(BEGIN) + len(BEGIN), doc.index(END)
-    from vjepa_wam.io import write_text_atomic
+    from vjepa_wam.core.io import write_text_atomic
 
     write_text_atomic(DOC, doc[:start] + "\n" + text + "\n" + doc[end:])
     print(f"table of {text.count(chr(10)) - 1} cases -> {DOC}", file=sys.stderr)

@@ -16,7 +16,7 @@ import av
 import numpy as np
 from PIL import Image, ImageDraw
 
-from vjepa_wam.io import atomic_path
+from vjepa_wam.core.io import atomic_path
 
 CAPTION_PX = 14
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw
 
-from vjepa_wam.io import atomic_path
+from vjepa_wam.core.io import atomic_path
 from vjepa_wam.sim.demo import EVAL_SEED_OFFSET, DemoEnv
 from vjepa_wam.sim.shift import CATEGORIES, LEVELS
 

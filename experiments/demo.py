@@ -35,7 +35,7 @@ from typing import Any
 import yaml
 
 from vjepa_wam.cli import wam_of_configs
-from vjepa_wam.io import write_json_atomic
+from vjepa_wam.core.io import write_json_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_CONFIG = REPO / "configs" / "demo.yaml"

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.io import atomic_path, write_json_atomic
+from vjepa_wam.core.io import atomic_path, write_json_atomic
 
 CAMERA_KEYS = {"agentview": "agentview_rgb", "wrist": "eye_in_hand_rgb"}  # view -> LIBERO HDF5 key
 _ENVS: dict[tuple, Any] = {}  # one simulator per process and configuration

@@ -35,7 +35,7 @@ from typing import Any
 import yaml
 
 from experiments.demo import REPO, _bin, run
-from vjepa_wam.io import atomic_path, write_json_atomic
+from vjepa_wam.core.io import atomic_path, write_json_atomic
 
 CONFIGS = REPO / "configs" / "encoder_pretrain"
 RESULTS = REPO / "benchmarks" / "results" / "encoder_pretraining.json"

@@ -36,7 +36,7 @@ import numpy as np
 import yaml
 
 from experiments.demo import _bin, _last_checkpoint, convert_and_encode, run, train_and_evaluate
-from vjepa_wam.io import write_json_atomic
+from vjepa_wam.core.io import write_json_atomic
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIGS = (REPO / "configs" / "libero.yaml", REPO / "configs" / "libero_cpu.yaml")

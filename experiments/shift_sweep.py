@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.io import write_json_atomic, write_text_atomic
+from vjepa_wam.core.io import write_json_atomic, write_text_atomic
 from vjepa_wam.sim.shift import CATEGORIES
 
 BOOTSTRAP = 2000

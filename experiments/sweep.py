@@ -29,7 +29,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from experiments.demo import ENCODER, REPO, eval_json, prepare_data, run, train_and_evaluate
-from vjepa_wam.io import write_text_atomic
+from vjepa_wam.core.io import write_text_atomic
 
 ABLATIONS = {"full": "Full model", "context_only": "Context-only", "no_future_loss": "Future queries, no future loss"}
 ENCODER_COLUMNS = ["encoder", "family", "frozen_params_M", "latent_dim", "success_demo", "episodes",

@@ -254,7 +254,7 @@ def generate(
             f"episodes={episodes}, probe_episodes={probe_episodes}, varied_probe_episodes="
             f"{varied_probe_episodes}: expected >= 1 each"
         )
-    from vjepa_wam.io import write_json_atomic
+    from vjepa_wam.core.io import write_json_atomic
     from vjepa_wam.sim.demo import DemoEnv
 
     out = Path(out_dir)

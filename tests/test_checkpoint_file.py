@@ -12,7 +12,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_the_config_modules_register_their_classes():
-    from vjepa_wam.checkpoint_file import allowed_globals
+    from vjepa_wam.core.checkpoint_file import allowed_globals
     from vjepa_wam.control.config import ControlConfig, OneEuroConfig
     from vjepa_wam.models import ActionExpertConfig, PredictorConfig
     from vjepa_wam.models.config import WAMConfig
@@ -37,7 +37,7 @@ def test_a_first_read_in_a_fresh_process_finds_the_classes_allowed(tmp_path):
                 "vjepa_wam": {"stage": "world_action", "wam": wam.to_dict()}}, ckpt)  # fmt: skip
     script = (
         "import sys\n"
-        "from vjepa_wam.checkpoint_file import read_checkpoint\n"
+        "from vjepa_wam.core.checkpoint_file import read_checkpoint\n"
         "assert 'vjepa_wam.models.config' not in sys.modules and 'vjepa_wam.control.config' not in sys.modules\n"
         f"ckpt = read_checkpoint({str(ckpt)!r})\n"
         "print(type(ckpt['hyper_parameters']['wam']).__name__, ckpt['hyper_parameters']['wam'].chunk,"

@@ -17,7 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("vjepa_wam", "data_prep", "experiments", "benchmarks")
-BOTTOM = ("vjepa_wam.nn", "vjepa_wam.io", "vjepa_wam.registry")  # import nothing of the project
+BOTTOM = ("vjepa_wam.nn", "vjepa_wam.core.io", "vjepa_wam.core.registry")  # import nothing of the project
 
 
 def project_modules(root: Path) -> dict[str, Path]:

@@ -1,4 +1,4 @@
-"""Atomic writes and the MP4 writer (vjepa_wam/io.py)."""
+"""Atomic writes and the MP4 writer (vjepa_wam/core/io.py)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from vjepa_wam.data.shards import Mp4Codec
-from vjepa_wam.io import (
+from vjepa_wam.core.io import (
     append_jsonl,
     atomic_path,
     save_torch_atomic,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from vjepa_wam.registry import Registry
+from vjepa_wam.core.registry import Registry
 
 
 def test_entries_by_name_and_a_second_registration_refused():

@@ -11,7 +11,7 @@ import pkgutil
 import lightning as L
 import pytest
 
-from vjepa_wam.settings import Free, Nested, OneOf, Range, SettingError, check_settings, declared
+from vjepa_wam.core.settings import Free, Nested, OneOf, Range, SettingError, check_settings, declared
 
 #: the packages whose classes users configure (simulators are configured through RolloutEvaluation's fields)
 PACKAGES = ("vjepa_wam.modules", "vjepa_wam.data", "vjepa_wam.callbacks", "vjepa_wam.control", "vjepa_wam.serve",

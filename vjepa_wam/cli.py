@@ -23,7 +23,7 @@ from pathlib import Path
 
 import yaml
 
-from vjepa_wam.io import DataError
+from vjepa_wam.core.io import DataError
 from vjepa_wam.modules.base import CKPT_KEY, WAM_SECTION
 
 EXTRA_COMMANDS = ("info", "encoders", "serve", "export")
@@ -153,7 +153,7 @@ def _deploy(command: str, argv: list[str]) -> None:
 
 
 def _checkpoint_stage(path: str) -> str | None:
-    from vjepa_wam.checkpoint_file import read_checkpoint
+    from vjepa_wam.core.checkpoint_file import read_checkpoint
 
     return read_checkpoint(path, "--ckpt_path")[CKPT_KEY]["stage"]
 
@@ -286,7 +286,7 @@ def _make_cli_class():
                 return
             from jsonargparse._util import import_object
 
-            from vjepa_wam.checkpoint_file import allow_config_classes, read_checkpoint
+            from vjepa_wam.core.checkpoint_file import allow_config_classes, read_checkpoint
 
             model_cls = import_object(self.config[sub].model.class_path)
             checkpoint = read_checkpoint(ckpt, "--ckpt_path")
@@ -345,7 +345,7 @@ def main(argv: list[str] | None = None) -> None:
 
     A bad setting (a config value out of its declared range, a misspelled key, a value of the wrong type, a
     contradiction between sections) is one line naming the field and the fix, exit status 2; a file that is not
-    what it claims to be (``vjepa_wam.io.DataError``: a checkpoint, a manifest) is one line naming the file,
+    what it claims to be (``vjepa_wam.core.io.DataError``: a checkpoint, a manifest) is one line naming the file,
     exit status 1.  ``VJEPA_WAM_TRACEBACK=1`` shows the whole traceback instead.
     """
     from lightning.fabric.utilities.exceptions import MisconfigurationException

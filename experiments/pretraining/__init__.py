@@ -21,7 +21,7 @@ import importlib
 
 from experiments.pretraining.base import PretrainObjective
 
-from vjepa_wam.registry import Registry
+from vjepa_wam.core.registry import Registry
 
 #: objective name -> ``module:Class`` (imported when built)
 OBJECTIVES: Registry[str] = Registry("pretraining objective")

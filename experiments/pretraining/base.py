@@ -1,6 +1,6 @@
 """What every pretraining objective provides, and the pieces several of them share (EMA, trainable encoders).
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations

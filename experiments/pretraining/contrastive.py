@@ -7,7 +7,7 @@ project's ``minilm_l6``) through another projection.  Both are L2-normalized and
 InfoNCE loss of a batch (CLIP's, InternVideo's video-text stage), with a learned temperature.  Caption embeddings
 are computed once per distinct caption (the text encoder is frozen).  The exported encoder is the tower.
 
-Shape letters as in ``vjepa_wam/constants.py``; E text width, J joint embedding width.
+Shape letters as in ``vjepa_wam/core/constants.py``; E text width, J joint embedding width.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ A caption says where the gripper goes during the clip and what the scene holds, 
 (never seen by the encoder): ``"the gripper moves left and down, ending over the blue cube. on the table: blue,
 green and red cubes."``.  Image directions: +y is right in the front view, +x towards the camera.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset
 
-from vjepa_wam.io import read_json
+from vjepa_wam.core.io import read_json
 from vjepa_wam.data.shards import iter_records, npy_load, sha256_file
-from vjepa_wam.settings import COUNT, FLAG, POSITIVE_INT, SEED, Free, check_settings
+from vjepa_wam.core.settings import COUNT, FLAG, POSITIVE_INT, SEED, Free, check_settings
 
 CORPUS_FORMAT = "vjepa_wam.video_corpus/1"
 SPLITS = ("corpus", "probe", "probe_varied")

@@ -17,7 +17,7 @@ What differs between the two variants follows their architectures (``vjepa_wam.e
   visible tokens (weight ``dense_weight``); and a share ``image_fraction`` of steps on single frames through
   ``patch_embed_img`` + ``img_mod_embed`` (joint image-video training).
 
-The exported encoder is the EMA target, as V-JEPA releases it.  Shape letters as in ``vjepa_wam/constants.py``;
+The exported encoder is the EMA target, as V-JEPA releases it.  Shape letters as in ``vjepa_wam/core/constants.py``;
 P tubelets, M encoder width.
 """
 

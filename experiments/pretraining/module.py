@@ -21,7 +21,7 @@ import torch
 
 from experiments.pretraining import OBJECTIVES, build_objective
 from vjepa_wam.modules.base import CKPT_KEY, warmup_cosine
-from vjepa_wam.settings import Free, OneOf, Range, check_settings
+from vjepa_wam.core.settings import Free, OneOf, Range, check_settings
 
 
 class EncoderPretraining(L.LightningModule):

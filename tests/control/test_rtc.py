@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from tests.models.tiny import ACTION_DIM, CHUNK, randomize_zero_inits, tiny_batch, tiny_wam
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.control import ActionPrefix
 from vjepa_wam.control.rtc import guidance_weight, prefix_weights, rtc_sample, stack_prefixes
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from data_prep.testing import flip_bit, relist_shard, write_foreign_tar
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.data.datamodules import JointDataModule, PretrainDataModule
 from vjepa_wam.data.shards import ShardError
 from vjepa_wam.encoders import build_encoder

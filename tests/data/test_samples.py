@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.data.samples import (
     CLIP_OFFSETS_DROID,
     SampleSpec,

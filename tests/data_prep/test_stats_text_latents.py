@@ -118,7 +118,7 @@ def test_latents_manifest_resume_and_precisions(root):
 
 def test_lerobot_v30_end_to_end_to_batches_in_both_modes(tmp_path):
     from data_prep.testing import LeRobotSpec, write_lerobot_dataset, write_model_config
-    from vjepa_wam import constants as K
+    from vjepa_wam.core import constants as K
     from vjepa_wam.data.datamodules import JointDataModule
 
     src = write_lerobot_dataset(tmp_path / "src", LeRobotSpec(version="v3.0", n_episodes=3, T=[10, 12, 9], codec="av1"))

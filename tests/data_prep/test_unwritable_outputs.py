@@ -8,7 +8,7 @@ import tempfile
 
 import pytest
 
-import vjepa_wam.io
+import vjepa_wam.core.io
 from data_prep.cli import main
 
 
@@ -62,7 +62,7 @@ def test_a_full_disk_mid_conversion_is_one_line_and_the_rerun_resumes_byte_ident
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         real_fsync(fd)
 
-    monkeypatch.setattr(vjepa_wam.io.os, "fsync", fills_up)
+    monkeypatch.setattr(vjepa_wam.core.io.os, "fsync", fills_up)
     out = tmp_path / "out"
     argv = ["libero-hdf5", "--src", str(libero_src), "--out", str(out), "--shard-size", "1"]
     capsys.readouterr()
@@ -71,6 +71,6 @@ def test_a_full_disk_mid_conversion_is_one_line_and_the_rerun_resumes_byte_ident
     assert err.startswith(f"vjepa-wam-prep libero-hdf5: error: --out {out}: cannot write: no space left on the device")
     assert err.endswith("MB free): free space and run the same command again (it resumes where it stopped)")
     assert not list(out.rglob("*.tmp"))
-    monkeypatch.setattr(vjepa_wam.io.os, "fsync", real_fsync)
+    monkeypatch.setattr(vjepa_wam.core.io.os, "fsync", real_fsync)
     assert main(argv) == 0
     assert _tree(out) == _tree(clean)

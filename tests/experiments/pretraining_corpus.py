@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from vjepa_wam.data.shards import json_bytes, npy_bytes, write_tar_atomic
-from vjepa_wam.io import write_json_atomic
+from vjepa_wam.core.io import write_json_atomic
 
 SIDE = 64
 

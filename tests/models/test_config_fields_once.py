@@ -42,7 +42,7 @@ ALLOWED: dict[tuple[str, str], str] = {
     ("vjepa_wam/sim/robocasa_gr1.py", "chunk"): "the RoboCasa-GR1 evaluation protocol's chunk",
     ("vjepa_wam/sim/demo.py", "blind"): "the demo task renders black frames (the data side of the blind control)",
     ("experiments/demo_gen.py", "blind"): "demonstrations stored with black frames (the blind control's data)",
-    ("vjepa_wam/io.py", "chunk"): "the read-buffer size of a file hash",
+    ("vjepa_wam/core/io.py", "chunk"): "the read-buffer size of a file hash",
     ("data_prep/libero_hdf5.py", "views"): "the HDF5 observation keys of the source files, not camera names",
     ("data_prep/cli.py", "views"): "the HDF5 observation keys of the LIBERO converter",
     ("benchmarks/render.py", "views"): "the demo task's cameras to render",

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from tests.models.tiny import ACTION_DIM, CHUNK, randomize_zero_inits, tiny_batch, tiny_wam
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.nn.rope import apply_rope_3d, grid_coords
 
 

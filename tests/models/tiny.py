@@ -10,7 +10,7 @@ import dataclasses
 
 import torch
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.models import ActionExpertConfig, PredictorConfig, WorldActionModel
 from vjepa_wam.models.config import WAMConfig
 

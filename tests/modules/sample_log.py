@@ -7,7 +7,7 @@ from pathlib import Path
 
 import lightning as L
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 
 
 class SampleIdLog(L.Callback):

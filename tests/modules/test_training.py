@@ -13,7 +13,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.cli import build_module_from_config
 from vjepa_wam.cli import run_cli as main
 

@@ -41,8 +41,8 @@ import torch
 from lightning.pytorch.trainer.states import TrainerFn
 
 from vjepa_wam.control import ControlConfig
-from vjepa_wam.io import write_text_atomic
-from vjepa_wam.settings import COUNT, POSITIVE_INT, Free, Nested, Range, check_settings
+from vjepa_wam.core.io import write_text_atomic
+from vjepa_wam.core.settings import COUNT, POSITIVE_INT, Free, Nested, Range, check_settings
 from vjepa_wam.sim import EvalSummary, list_episodes, run_evaluation, shard_episodes, summarize
 from vjepa_wam.sim.base import EpisodeSpec
 from vjepa_wam.sim.evaluate import train_frame_sizes

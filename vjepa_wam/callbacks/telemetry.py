@@ -7,8 +7,8 @@ import time
 import lightning as L
 import torch
 
-from vjepa_wam import constants as K
-from vjepa_wam.settings import POSITIVE_INT, check_settings
+from vjepa_wam.core import constants as K
+from vjepa_wam.core.settings import POSITIVE_INT, check_settings
 
 
 def _batch_size(batch: dict) -> int:

@@ -15,8 +15,8 @@ from typing import Any
 
 import lightning as L
 
-from vjepa_wam.io import atomic_path
-from vjepa_wam.settings import POSITIVE_INT, Free, Range, check_settings
+from vjepa_wam.core.io import atomic_path
+from vjepa_wam.core.settings import POSITIVE_INT, Free, Range, check_settings
 
 
 class TimeBudget(L.Callback):

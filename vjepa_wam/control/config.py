@@ -28,8 +28,8 @@ from typing import Any, ClassVar, Literal, get_args
 
 import numpy as np
 
-from vjepa_wam.checkpoint_file import allow
-from vjepa_wam.settings import Nested, OneOf, Range, Setting, check_settings
+from vjepa_wam.core.checkpoint_file import allow
+from vjepa_wam.core.settings import Nested, OneOf, Range, Setting, check_settings
 
 Mode = Literal["sync", "sync_te", "async", "async_te", "rtc"]
 MODES: tuple[str, ...] = get_args(Mode)

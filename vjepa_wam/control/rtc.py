@@ -16,7 +16,7 @@ rows d <= i < P, 0 after.  On top, the d frozen rows are held on the flow path o
 ``x_i = (1 - tau) noise_i + tau y_i`` (a hard mask), so the returned chunk reproduces them exactly.
 
 The sampler needs only ``velocity_fn(actions_BKA, tau_B) -> velocity_BKA`` over a cached context, the function
-whose Euler integration is the policy's plain sampler.  Shape letters as in ``vjepa_wam/constants.py``.
+whose Euler integration is the policy's plain sampler.  Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations

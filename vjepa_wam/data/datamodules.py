@@ -23,7 +23,7 @@ holds the same object.  ``setup`` checks the dataset itself before any step: the
 (saying what to run when it is missing), then the views, stats and prompt embeddings, and derives the gradient
 accumulation of ``global_batch_size``.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from pathlib import Path
 import lightning as L
 from lightning.pytorch.utilities import rank_zero_info
 
-from vjepa_wam.io import read_json
-from vjepa_wam import constants as K
+from vjepa_wam.core.io import read_json
+from vjepa_wam.core import constants as K
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.normalization import MODES as NORMALIZATION_MODES
 from vjepa_wam.data.normalization import Normalizer
@@ -47,7 +47,7 @@ from vjepa_wam.data.samples import CLIP_OFFSETS_LIBERO, SampleSpec
 from vjepa_wam.data.shards import load_manifest
 from vjepa_wam.data.streams import EpochLoader, KeepAll, SampleStream, SplitFilter, StreamConfig, shard_list
 from vjepa_wam.models.config import WAMConfig, as_wam_config
-from vjepa_wam.settings import COUNT, FLAG, POSITIVE_INT, SEED, Free, OneOf, Range, check_settings
+from vjepa_wam.core.settings import COUNT, FLAG, POSITIVE_INT, SEED, Free, OneOf, Range, check_settings
 
 LATENT_MODES = ("cached", "online")
 
@@ -94,7 +94,7 @@ class WAMDataModule(L.LightningDataModule):
         with_actions: yield ACTIONS / ACTION_MASK (joint training) or not (pretraining).
     """
 
-    #: declared ranges of the arguments (``vjepa_wam.settings``), checked before anything is read
+    #: declared ranges of the arguments (``vjepa_wam.core.settings``), checked before anything is read
     SETTINGS = {
         "root": Free("a directory: its manifest.json is checked at setup, naming the converter to run"),
         "latents": OneOf(LATENT_MODES),

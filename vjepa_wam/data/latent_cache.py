@@ -20,7 +20,7 @@ Prompt embeddings live in ``<root>/text/<text encoder name>/``: ``index.json`` (
 prompt the [offset, length] of its valid tokens) and ``tokens.npy`` (all valid tokens, (L_total, E),
 bf16 bits), memory-mapped by every dataloader worker.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from vjepa_wam.data.shards import check_shard_entries, npy_bytes, npy_load
-from vjepa_wam.io import atomic_path, read_json, write_json_atomic
+from vjepa_wam.core.io import atomic_path, read_json, write_json_atomic
 
 LATENT_FORMAT = "vjepa_wam.latents/1"
 TEXT_FORMAT = "vjepa_wam.text/1"

@@ -10,7 +10,7 @@ A dimension whose range is (numerically) zero maps to 0 and denormalizes to its 
 LightningModule checkpoints carry it and the rollout policy denormalizes actions with exactly the
 statistics the model was trained with.  It accepts torch tensors and numpy arrays alike.
 
-Shape letters as in ``vjepa_wam/constants.py``; ``...`` = any leading dims.
+Shape letters as in ``vjepa_wam/core/constants.py``; ``...`` = any leading dims.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from vjepa_wam.io import read_json
+from vjepa_wam.core.io import read_json
 
 MODES = {"quantile": ("q01", "q99"), "minmax": ("min", "max")}
 _EPS = 1e-8

@@ -16,7 +16,7 @@ DROID pretraining subsamples 15 Hz to 5 Hz through the offsets (-3, 0, 3, ..., 2
 decision stride of 3.  Augmentation (online mode only, since it cannot be cached) is one random crop of
 95-100% of the area plus one rotation within +/-3 degrees, shared by every frame and view of a clip.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.data.shards import Episode
 
 if TYPE_CHECKING:

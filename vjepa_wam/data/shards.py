@@ -18,7 +18,7 @@ and decode time for several times less disk (how much depends on the footage).
 Tar headers are fixed (mtime 0, uid/gid 0, empty user/group names, mode 0644, GNU format) and the
 member order is fixed, so re-writing the same episodes gives byte-identical shards.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from vjepa_wam.io import atomic_path, read_json, sha256_file, write_video
+from vjepa_wam.core.io import atomic_path, read_json, sha256_file, write_video
 
 EPISODE_FORMAT = "vjepa_wam.episodes/1"
 META, ACTIONS, STATE = "meta.json", "actions.npy", "state.npy"
@@ -238,7 +238,7 @@ def add_member(tar: tarfile.TarFile, name: str, data: bytes) -> None:
 
 
 def write_tar_atomic(path: str | Path, members: Iterator[tuple[str, bytes]] | list[tuple[str, bytes]]) -> str:
-    """Write members to ``path`` atomically (``vjepa_wam.io.atomic_path``); returns the shard's sha256."""
+    """Write members to ``path`` atomically (``vjepa_wam.core.io.atomic_path``); returns the shard's sha256."""
     with atomic_path(path) as tmp:
         with tarfile.open(tmp, "w", format=tarfile.GNU_FORMAT) as tar:
             for name, data in members:

@@ -19,7 +19,7 @@ worker, epoch), so a stream is deterministic for a seed.  :class:`EpochLoader` a
 the main process before workers start, so successive epochs differ; an epoch's stream is the same read
 in-process or by one dataloader worker, and in a process resumed at that epoch (``SampleStream.stream_epoch``).
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import torch
 import webdataset as wds
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.data import latent_cache as lc
 from vjepa_wam.data.normalization import Normalizer
 from vjepa_wam.data.samples import SampleSpec, augment_clip, choose_instruction, clip_video, low_dim_sample

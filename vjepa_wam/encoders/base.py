@@ -13,7 +13,7 @@ this base class implements the paper's two calls on top of them
 
 Views are encoded independently (batch B*V) and the outputs re-ordered (tubelet, view, row, column).
 
-Shape letters as in ``vjepa_wam/constants.py``; P = tubelets, h/w = latent grid.
+Shape letters as in ``vjepa_wam/core/constants.py``; P = tubelets, h/w = latent grid.
 """
 
 from __future__ import annotations

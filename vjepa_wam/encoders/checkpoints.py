@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from vjepa_wam.io import sha256_file
+from vjepa_wam.core.io import sha256_file
 
 SAFETENSORS_INDEXES = ("model.safetensors.index.json", "diffusion_pytorch_model.safetensors.index.json")
 SAFETENSORS_FILES = ("model.safetensors", "diffusion_pytorch_model.safetensors")

@@ -38,7 +38,7 @@ def save_weights(encoder: FrozenEncoder, path: Path) -> str:
     """Writes ``path`` (.safetensors) atomically; returns its sha256."""
     from safetensors.torch import save_file
 
-    from vjepa_wam.io import atomic_path, sha256_file
+    from vjepa_wam.core.io import atomic_path, sha256_file
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path) as tmp:

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from vjepa_wam.encoders.base import FrozenEncoder, PreprocessContract
-from vjepa_wam.registry import Registry
+from vjepa_wam.core.registry import Registry
 
 FAMILY_MODULES = (
     "vjepa_wam.encoders.vjepa",

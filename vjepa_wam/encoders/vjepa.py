@@ -14,7 +14,7 @@ positions.  Its ``.pt`` (``target_encoder``) loads into the same module; its Hug
 embeddings and the layers separately so the context path sees the kept tokens only (the built-in context
 mask of ``VJEPA2Model`` is applied after the encoder, which is not the paper's semantics).
 
-Shape letters as in ``vjepa_wam/constants.py``; M = encoder width.
+Shape letters as in ``vjepa_wam/core/constants.py``; M = encoder width.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ where (K_j, V_j) is the predictor's context interface of the same layer; predict
 to action tokens.  A separate condition cross-attention (RMSNorm, zero-init output) reads
 [text tokens; state token].
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from vjepa_wam.models.cache import KV, ActionContext, ConditionKV, JointKV, Time
 from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights
 from vjepa_wam.models.predictor import Interface
 from vjepa_wam.nn.attention import merge_heads, split_heads
-from vjepa_wam.settings import POSITIVE_INT, Range, Setting
+from vjepa_wam.core.settings import POSITIVE_INT, Range, Setting
 
 
 @dataclass

@@ -6,7 +6,7 @@ from these objects (as litgpt's KV cache or openpi's ``past_key_values``).  Trai
 forward pass; the sampler builds each once where it does not change: the text K/V once per prompt, the state
 K/V and the predictor interface once per decision, the modulations once per Euler schedule.
 
-Shape letters as in ``vjepa_wam/constants.py``; h heads of d channels, L condition tokens ([text; state]),
+Shape letters as in ``vjepa_wam/core/constants.py``; h heads of d channels, L condition tokens ([text; state]),
 Nc context tokens.  K / V are laid out (B, h, N, d) as ``scaled_dot_product_attention`` reads them.
 """
 

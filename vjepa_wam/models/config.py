@@ -19,11 +19,11 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from vjepa_wam.checkpoint_file import allow
+from vjepa_wam.core.checkpoint_file import allow
 from vjepa_wam.models.action_expert import ActionExpertConfig
 from vjepa_wam.models.predictor import FuturePredictor, PredictorConfig, TokenGeometry
 from vjepa_wam.models.wam import WorldActionModel
-from vjepa_wam.settings import FLAG, POSITIVE_INT, Free, Nested, Range, Setting, check_settings
+from vjepa_wam.core.settings import FLAG, POSITIVE_INT, Free, Nested, Range, Setting, check_settings
 
 #: LIBERO's cameras, in the model order of the paper's runs
 DEFAULT_VIEWS = ("agentview", "wrist")

@@ -26,7 +26,7 @@ action scale.  :meth:`FastPolicyCore.context` and :meth:`FastPolicyCore.velocity
 sampler evaluates the same velocity over the same cached context.  Inputs are preprocessed pixels
 (``FrozenEncoder.preprocess``) or context latents.
 
-Shape letters as in ``vjepa_wam/constants.py``; X = B * V (views encoded independently), G = Euler steps.
+Shape letters as in ``vjepa_wam/core/constants.py``; X = B * V (views encoded independently), G = Euler steps.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Building blocks shared by the predictor and the action expert.
 
-Shape letters as in ``vjepa_wam/constants.py``; ``x_BNM`` is a token sequence of model width M,
+Shape letters as in ``vjepa_wam/core/constants.py``; ``x_BNM`` is a token sequence of model width M,
 ``cond_BLM`` the projected condition sequence ([text tokens; one state token]).
 """
 

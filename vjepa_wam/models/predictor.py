@@ -11,7 +11,7 @@ RoPE) and values at the context positions, computed from the normalized block in
 detached.  With ``future_queries=False`` (paper Table 9, context-only) the sequence is the context alone
 and no future latents are predicted.
 
-Shape letters as in ``vjepa_wam/constants.py``; Nc / Nf: context / future tokens.
+Shape letters as in ``vjepa_wam/core/constants.py``; Nc / Nf: context / future tokens.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from vjepa_wam.models.cache import KV, ConditionKV
 from vjepa_wam.models.layers import ConditionProjection, CrossAttention, init_weights
 from vjepa_wam.nn.attention import merge_heads, split_heads
 from vjepa_wam.nn.rope import apply_rope, grid_coords, rope_tables, view_index
-from vjepa_wam.settings import FLAG, POSITIVE_INT, Range, Setting
+from vjepa_wam.core.settings import FLAG, POSITIVE_INT, Range, Setting
 
 Interface = list[tuple[torch.Tensor, torch.Tensor]]  # per layer: (K_BhNcd with RoPE, V_BhNcd)
 

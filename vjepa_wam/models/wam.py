@@ -5,7 +5,7 @@ targets, Eq. 7) and the total L_action + lambda_future * L_future (Eq. 9).  ``pr
 imagine-then-act: one predictor pass builds the context interface, which is cached while 10 Euler steps
 evaluate only the expert.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.models.action_expert import ActionExpert, ActionExpertConfig
 from vjepa_wam.models.cache import ActionContext, JointKV, PromptKV
 from vjepa_wam.models.flow import euler_sample, flow_time, interpolate, masked_mse, sample_tau

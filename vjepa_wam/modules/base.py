@@ -14,7 +14,7 @@
   with its datamodule and latent cache (the same ``WAMConfig``, tubelets against the clip offsets, state / action
   widths against the dataset, latent shapes), raising one line per problem that names the config field and the fix.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ import torch
 import torch.nn.functional as F
 from lightning.pytorch.cli import OptimizerCallable
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.models.config import WAMConfig, as_wam_config
-from vjepa_wam.checkpoint_file import allow_config_classes
-from vjepa_wam.settings import SEED, Free, Nested, Range, check_settings
+from vjepa_wam.core.checkpoint_file import allow_config_classes
+from vjepa_wam.core.settings import SEED, Free, Nested, Range, check_settings
 
 CKPT_KEY = "vjepa_wam"
 #: where the model's settings live in a run's config (``--model.init_args.wam.encoder NAME``)
@@ -59,7 +59,7 @@ def warmup_cosine(step: int, total: int, warmup_fraction: float) -> float:
 
 
 # Lightning reads checkpoints with ``weights_only``: the config classes a stage module's hyper-parameters hold are the
-# project's own dataclasses (``vjepa_wam.checkpoint_file.allowed_globals``), allowed for every such read.
+# project's own dataclasses (``vjepa_wam.core.checkpoint_file.allowed_globals``), allowed for every such read.
 allow_config_classes()
 
 class StageModule(L.LightningModule):
@@ -78,7 +78,7 @@ class StageModule(L.LightningModule):
     """
 
     stage: str = ""
-    #: declared ranges of the arguments (``vjepa_wam.settings``), checked before anything is built
+    #: declared ranges of the arguments (``vjepa_wam.core.settings``), checked before anything is built
     SETTINGS = {
         "wam": Nested(WAMConfig),
         "optimizer": Free("an optimizer class and its arguments: the optimizer checks them"),

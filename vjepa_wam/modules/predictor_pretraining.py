@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import torch
 
-from vjepa_wam import constants as K
+from vjepa_wam.core import constants as K
 from vjepa_wam.models.wam import future_l1
 from vjepa_wam.modules.base import StageModule
 

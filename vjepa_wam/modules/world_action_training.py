@@ -16,11 +16,11 @@ from __future__ import annotations
 import torch
 from lightning.pytorch.utilities import rank_zero_info
 
-from vjepa_wam import constants as K
-from vjepa_wam.checkpoint_file import read_checkpoint
+from vjepa_wam.core import constants as K
+from vjepa_wam.core.checkpoint_file import read_checkpoint
 from vjepa_wam.modules.base import CKPT_KEY, WAM_SECTION, StageModule
 from vjepa_wam.policy import WAMPolicy
-from vjepa_wam.settings import FLAG, Free, Range
+from vjepa_wam.core.settings import FLAG, Free, Range
 
 #: predictor state-dict prefixes whose shape (or meaning) follows the embodiment: the state projection of the
 #: condition sequence (LayerNorm + Linear over the state dims) and the per-camera view embeddings.

@@ -1,6 +1,6 @@
 """Multi-head attention helpers: head split / merge and the key-padding mask shaped for SDPA.
 
-Shape letters as in ``vjepa_wam/constants.py``; ``h`` heads of ``d`` channels, ``X = h * d``.
+Shape letters as in ``vjepa_wam/core/constants.py``; ``h`` heads of ``d`` channels, ``X = h * d``.
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from typing import Any
 
 import torch
 
-from vjepa_wam.io import atomic_path, sha256_file, write_json_atomic, write_text_atomic
+from vjepa_wam.core.io import atomic_path, sha256_file, write_json_atomic, write_text_atomic
 from vjepa_wam.policy.policy_config import (
     PolicyConfig,
     add_embodiment_arguments,

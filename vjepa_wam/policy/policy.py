@@ -15,7 +15,7 @@ the number of simulator workers and however their requests were batched.  A requ
 (``PolicyRequest.prefix``, the ``rtc`` execution mode) gets its chunk by real-time chunking (``vjepa_wam.control.rtc``)
 over the same cached context and velocity.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations

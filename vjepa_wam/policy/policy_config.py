@@ -14,11 +14,11 @@ from typing import Any, ClassVar
 
 import torch
 
-from vjepa_wam.io import read_json
+from vjepa_wam.core.io import read_json
 from vjepa_wam.data.normalization import Normalizer
 from vjepa_wam.models.config import WAMConfig
 from vjepa_wam.models.wam import WorldActionModel
-from vjepa_wam.settings import POSITIVE_INT, Free, Nested, Setting, check_settings
+from vjepa_wam.core.settings import POSITIVE_INT, Free, Nested, Setting, check_settings
 
 CKPT_KEY = "vjepa_wam"  # the checkpoint entry the training stages write (``vjepa_wam.modules.base``)
 FORMAT = "vjepa_wam.policy/2"
@@ -108,7 +108,7 @@ class PolicyConfig:
         return cls(**body).checked(source)
 
     def checked(self, source: str) -> PolicyConfig:
-        """Itself, once every field is within its declared range (``vjepa_wam.settings``); ``source`` names it."""
+        """Itself, once every field is within its declared range (``vjepa_wam.core.settings``); ``source`` names it."""
         check_settings(source, PolicyConfig, vars(self))
         self.model.checked(f"{source}: model")
         return self
@@ -177,7 +177,7 @@ def with_embodiment(config: PolicyConfig, args) -> PolicyConfig:
 
 def read_checkpoint(path: str | Path) -> tuple[PolicyConfig, dict[str, torch.Tensor]]:
     """(config, model state dict) of a world-action Lightning checkpoint, without the LightningModule."""
-    from vjepa_wam.checkpoint_file import read_checkpoint
+    from vjepa_wam.core.checkpoint_file import read_checkpoint
 
     ckpt = read_checkpoint(path, "--ckpt_path")
     config = PolicyConfig.from_checkpoint(ckpt, str(path))

@@ -14,7 +14,7 @@ one ``ValueError`` naming the key; the checks that depend on the served model (s
 are the server's (``vjepa_wam.serve.protocol.ObservationSpec``).  Plain Python + numpy: simulator workers and the
 light robot client import this module without torch.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations

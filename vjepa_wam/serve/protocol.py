@@ -35,7 +35,7 @@ Observation keys (openpi's by default; :class:`ObservationSpec` remaps them):
   request is in flight, ``{"actions": (P, A) float, "frozen_steps": d, "max_guidance": beta}``; the chunk is then
   sampled with real-time chunking.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations

@@ -439,7 +439,7 @@ def _spec(policy: WAMPolicy, remaps: Sequence[str], max_image_side: int = MAX_IM
 def load_policy(args: argparse.Namespace, run_config: dict | None = None) -> tuple[WAMPolicy, PolicyConfig, dict]:
     """(policy, its config, its identity) of ``--model`` or ``--ckpt_path`` (checked against the run's ``--config``
     YAML when given)."""
-    from vjepa_wam.io import sha256_file
+    from vjepa_wam.core.io import sha256_file
     from vjepa_wam.models.inference import InferenceOptions
     from vjepa_wam.policy.policy_config import check_run_config, read_checkpoint, with_embodiment
     from vjepa_wam.policy.export import read_export_with_identity

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.io import write_json_atomic, write_text_atomic
+from vjepa_wam.core.io import write_json_atomic, write_text_atomic
 from vjepa_wam.sim.base import EpisodeSpec, PolicyRequest, list_episodes
 from vjepa_wam.sim.evaluate import run_evaluation
 from vjepa_wam.sim.libero import LIBERO_SUITES

@@ -33,7 +33,7 @@ import numpy as np
 from vjepa_wam.control.config import ControlConfig
 from vjepa_wam.control.executor import ChunkExecutor, action_jerk
 from vjepa_wam.policy.request import PolicyRequest
-from vjepa_wam.registry import Registry
+from vjepa_wam.core.registry import Registry
 
 
 # -- data passed between simulator, worker and policy -------------------------------------------------

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from vjepa_wam.control.config import ControlConfig
-from vjepa_wam.io import write_text_atomic, write_video
+from vjepa_wam.core.io import write_text_atomic, write_video
 from vjepa_wam.policy.request import PolicyRequest, WireKeys
 from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Policy, env_entry, list_episodes
 from vjepa_wam.sim.results import append_result, is_lost, latest_records, merge_results, read_results, summarize

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.io import write_text_atomic
+from vjepa_wam.core.io import write_text_atomic
 from vjepa_wam.sim.base import (
     CameraGate,
     EnvSpec,

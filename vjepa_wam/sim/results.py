@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.io import append_jsonl
+from vjepa_wam.core.io import append_jsonl
 
 RESULT_KEYS = ("episode_id", "suite", "task", "category", "seed", "init_state", "instruction", "success", "steps",
                "seconds", "failure_reason", "lost", "infra_failures", "jerk")

@@ -2,7 +2,7 @@
 
 ``encode(prompts)`` returns ``(tokens_BLE float32, mask_BL bool)``: L is the longest tokenized prompt of
 the batch (at most ``max_length``), features at padded positions are zero, ``mask`` is True at valid
-tokens.  Shape letters as in ``vjepa_wam/constants.py``.
+tokens.  Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations

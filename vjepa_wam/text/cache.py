@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from vjepa_wam.io import save_torch_atomic, write_text_atomic
+from vjepa_wam.core.io import save_torch_atomic, write_text_atomic
 from vjepa_wam.text.base import FrozenTextEncoder
 
 DEFAULT_TEMPLATE = "{instruction}"

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from vjepa_wam.registry import Registry
+from vjepa_wam.core.registry import Registry
 from vjepa_wam.text.base import FrozenTextEncoder
 
 BUILD_SEED = 0

@@ -5,7 +5,7 @@ checkpoint through :func:`read_checkpoint`.  A Lightning checkpoint is a zip arc
 a text file, random bytes, an empty file and a directory are told apart from a truncated archive (its central
 directory, at the end, is missing) before anything is unpickled; the load itself runs with ``weights_only=True``
 and an allow-list of our config classes (no code runs from the file), and the result must carry the
-``vjepa_wam`` entry the training stages write.  Each problem is one :class:`~vjepa_wam.io.DataError` line
+``vjepa_wam`` entry the training stages write.  Each problem is one :class:`~vjepa_wam.core.io.DataError` line
 naming the field and the file.
 """
 
@@ -19,7 +19,7 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
-from vjepa_wam.io import DataError
+from vjepa_wam.core.io import DataError
 
 CKPT_KEY = "vjepa_wam"  # the entry the training stages write (``vjepa_wam.modules.base.on_save_checkpoint``)
 ZIP_MAGIC = b"PK\x03\x04"

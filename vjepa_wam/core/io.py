@@ -10,7 +10,7 @@ logs); :func:`sha256_file` the one streamed file hash.  Reading: :func:`read_jso
 files a user points us at (manifests, stats, indexes), and :class:`DataError` the error for a file that is not what
 it claims to be.  This module imports nothing else of ``vjepa_wam``.
 
-Shape letters as in ``vjepa_wam/constants.py``.
+Shape letters as in ``vjepa_wam/core/constants.py``.
 """
 
 from __future__ import annotations
