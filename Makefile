@@ -46,18 +46,20 @@ $(STAMP): pyproject.toml
 
 # The whole suite after the linter and the simulator venvs its integration tier runs in (CI: .ci/run); test-fast is
 # the unit tier (no integration tests). Both run in
-# TEST_WORKERS pytest-xdist processes, a test file per process at a time (its module and session fixtures built once).
+# TEST_WORKERS pytest-xdist processes, a test file per process at a time (its module and session fixtures built once),
+# handed out in collection order, where tests/conftest.py puts the longest files first (PYTEST_DIST).
 TEST_WORKERS ?= 2
+PYTEST_DIST = -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: lint sim-libero-plus sim-gr1
-	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest $(PYTEST_DIST)
 
 test-fast: $(STAMP)
-	$(PY) -m pytest -m "not integration" -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -m "not integration" $(PYTEST_DIST)
 
 # The unit tier and every test that compares with recorded values (marker golden), with torch forced onto its generic
 # kernels: a value that depends on this CPU's instruction set fails here, not on a user's machine (CI runs it).
 test-portability: $(STAMP)
-	ATEN_CPU_CAPABILITY=default $(PY) -m pytest -m "not integration or golden" -n $(TEST_WORKERS) --dist loadfile
+	ATEN_CPU_CAPABILITY=default $(PY) -m pytest -m "not integration or golden" $(PYTEST_DIST)
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

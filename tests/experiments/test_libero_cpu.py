@@ -59,6 +59,26 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
             np.testing.assert_array_equal(episode.frames["agentview"], recorded["agentview_rgb"][:-1, ::-1, ::-1])
             np.testing.assert_allclose(episode.actions, recorded["actions"][1:], rtol=0, atol=1e-6)
         assert episode.instructions == [row["language"]]
+    # what the rollouts show the policy in a recorded state is what training read for it: frame j of a converted
+    # episode is the observation of the state before its action j (the file's states[j + 1]: the file's first step
+    # is dropped). Measured on the 64 px demonstrations of the full run: mean |difference| 0.4-0.6 grey levels
+    # (agentview), 0.6-2.4 (wrist), state within 1e-3 (a set state against a stepped one); one step off gives
+    # 2.0-2.5, 6-14 and 0.012, an unrotated image about 53.
+    from vjepa_wam.sim.libero import LiberoEnv
+
+    env = LiberoEnv("libero_object", 0, image_size=64)
+    try:
+        env.reset()
+        with h5py.File(out / "raw" / f"{TASK}_demo.hdf5", "r") as f:
+            states = f["data"]["demo_0"]["states"][()]
+        episode = episodes["demo_0"]
+        for j in (0, len(episode.actions) // 2, len(episode.actions) - 1):
+            seen = env.observe_state(states[j + 1])
+            assert np.abs(seen.images["agentview"].astype(int) - episode.frames["agentview"][j]).mean() < 1.2, j
+            assert np.abs(seen.images["wrist"].astype(int) - episode.frames["wrist"][j]).mean() < 4.0, j
+            np.testing.assert_allclose(seen.state, episode.state[j], rtol=0, atol=4e-3)
+    finally:
+        env.close()
     # resumable: a second run finds every stage's output and redoes nothing
     hdf5 = (out / "raw" / f"{TASK}_demo.hdf5").stat().st_mtime_ns
     served_bytes = (out / "served" / "task00.jsonl").read_bytes()

@@ -125,3 +125,24 @@ def test_a_segment_through_a_worker(tmp_path):
     assert (record["success"], record["steps"], record["failure_reason"]) == (False, 24, "max_steps")
     assert record["init_state"] == 0 and record["seed"] == 7 and "black bowl" in record["instruction"]
     assert policy.batches == [["libero_spatial/00/000"]] * 2  # decisions at t=0 and t=16
+
+
+@pytest.mark.integration
+def test_a_script_may_load_torchs_triton_after_it_built_an_env(tmp_path):
+    """A user script that builds a LIBERO env and then loads a policy (torch._dynamo imports libtriton) used to die:
+    libtriton loaded after Mesa's LLVM segfaults. The adapter loads it first (a fresh process: the test process
+    has it loaded already)."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("triton")
+    script = ("from vjepa_wam.sim.libero import LiberoEnv\n"
+              "env = LiberoEnv('libero_spatial', 0, image_size=32, max_steps=2)\n"
+              "obs = env.reset(init_state=0)\n"
+              "import triton._C.libtriton\n"
+              "print('rendered', obs.images['agentview'].shape)\n")
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                          env={**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "rendered (32, 32, 3)" in done.stdout

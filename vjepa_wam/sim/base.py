@@ -23,6 +23,7 @@ from __future__ import annotations
 import abc
 import difflib
 import importlib
+import importlib.util
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -271,6 +272,18 @@ register_env("demo_shift", "vjepa_wam.sim.demo:DemoEnv", categories="all")  # LI
 
 
 # -- the episode loop -----------------------------------------------------------------------------------
+def load_llvm_users_in_order() -> None:
+    """Load triton's ``libtriton`` (when installed) before a simulator opens a GL context.
+
+    Mesa's llvmpipe (MuJoCo's GL on a CPU) and ``libtriton`` (imported by ``torch._dynamo``, e.g. through
+    ``torchvision.ops`` or a policy's first ``torch.compile``) each carry their own LLVM; loading ``libtriton``
+    after Mesa's LLVM is in the process segfaults, the other order works.  Every simulator adapter calls this
+    before it builds its environment, so a script may create an env first and load a policy after it.
+    """
+    if importlib.util.find_spec("triton") is not None:
+        importlib.import_module("triton._C.libtriton")
+
+
 def _prepare_action(spec: EnvSpec, action_A: np.ndarray) -> np.ndarray:
     action_A = np.asarray(action_A, dtype=np.float64).copy()
     if spec.binarize_gripper:

@@ -38,6 +38,7 @@ from vjepa_wam.sim.base import (
     EpisodeSpec,
     Observation,
     SimEnv,
+    load_llvm_users_in_order,
     quat_xyzw_to_axis_angle,
     select_tasks,
 )
@@ -217,6 +218,8 @@ class LiberoEnv(SimEnv):
         import_libero()
         from libero.libero.envs import OffScreenRenderEnv
 
+        load_llvm_users_in_order()
+
         suite = self._benchmark()
         if not 0 <= self.task_id < suite.n_tasks:
             raise ValueError(f"{self.suite} has {suite.n_tasks} tasks; task_id={self.task_id} is out of range")
@@ -252,6 +255,12 @@ class LiberoEnv(SimEnv):
                                  f"got init_state={init_state}")
             raw = self._env.set_init_state(self._init_states[init_state])
         return self._observation(raw) if render else None
+
+    def observe_state(self, flat_state: np.ndarray) -> Observation:
+        """The observation a policy gets in a recorded MuJoCo state (a LIBERO file's ``states[t]``), through the
+        rollouts' own path: checks recorded data against what an evaluation shows the policy."""
+        self._gate.open = True
+        return self._observation(self._env.set_init_state(np.asarray(flat_state)))
 
     def step(self, action: np.ndarray, render: bool = True) -> tuple[Observation | None, bool]:
         self._gate.open = render
