@@ -26,7 +26,6 @@ import json
 import os
 import re
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,6 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json  # noqa: E402
 from vjepa_wam.core.io import atomic_path, write_text_atomic  # noqa: E402
 from vjepa_wam.policy import WAMPolicy  # noqa: E402
+from vjepa_wam.serve.process import serve_subprocess  # noqa: E402
 from vjepa_wam.serve.protocol import packb, unpackb  # noqa: E402
 from vjepa_wam.policy.request import PolicyRequest, WireKeys  # noqa: E402
 
@@ -68,16 +68,9 @@ def synthetic_export(out: Path, name: str) -> Path:
     return out
 
 
-def start_server(source: list[str], args: argparse.Namespace, log: Path) -> tuple[subprocess.Popen, int]:
-    cmd = [sys.executable, "-m", "vjepa_wam", "serve", *source, "--port", "0", "--device", args.device,
-           "--dtype", args.dtype, "--threads", str(args.threads)]
-    with open(log, "w") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True)
-    for line in proc.stdout:
-        match = re.search(r"listening on ws://[\d.]+:(\d+)", line)
-        if match:
-            return proc, int(match.group(1))
-    raise RuntimeError(f"the server did not start: {log.read_text()[-2000:]}")
+def server_args(source: list[str], args: argparse.Namespace) -> list[str]:
+    """``vjepa-wam serve`` arguments: the policy (``--model DIR`` or ``--ckpt_path X``) and the benchmark's settings."""
+    return [*source, "--device", args.device, "--dtype", args.dtype, "--threads", str(args.threads)]
 
 
 def observations(policy: WAMPolicy, count: int, size: int, seed: int = 0) -> list[PolicyRequest]:
@@ -191,8 +184,8 @@ def main(argv: list[str] | None = None) -> Path:
             source = ["--ckpt_path", args.ckpt_path]
             policy = WAMPolicy.from_checkpoint(args.ckpt_path, args.device, None, options)
         sync = torch.cuda.synchronize if args.device.startswith("cuda") else (lambda: None)
-        proc, port = start_server(source, args, Path(tmp) / "server.log")
-        try:
+        with serve_subprocess(server_args(source, args), Path(tmp) / "server.log") as server:
+            port = server.port
             client = Client(port)
             size = policy.image_size
             warm = observations(policy, args.warmup, size, seed=1)
@@ -204,9 +197,6 @@ def main(argv: list[str] | None = None) -> Path:
             for _ in range(args.rounds):
                 for n in levels:
                     levels[n].append(throughput(port, n, message, args.seconds))
-        finally:
-            proc.terminate()
-            proc.wait(timeout=60)
     rate = {n: statistics.median(r["decisions_per_s"] for r in runs) for n, runs in levels.items()}
     payload = {
         "command": "python benchmarks/serve.py " + " ".join(argv if argv is not None else sys.argv[1:]),

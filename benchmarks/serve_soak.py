@@ -28,7 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import RESULTS, machine, write_json  # noqa: E402
-from benchmarks.serve import start_server, synthetic_export  # noqa: E402
+from benchmarks.serve import server_args, synthetic_export  # noqa: E402
+from vjepa_wam.serve.process import serve_subprocess  # noqa: E402
 from vjepa_wam.policy.request import PolicyRequest, WireKeys  # noqa: E402
 from vjepa_wam.serve.protocol import packb, unpackb  # noqa: E402
 
@@ -130,15 +131,15 @@ def main(argv: list[str] | None = None) -> Path:
     args.device, args.dtype = "cpu", "float32"
     with tempfile.TemporaryDirectory() as tmp:
         model = args.model or str(synthetic_export(Path(tmp) / "export", "cpu"))
-        proc, port = start_server(["--model", model, "--max-message-mb", str(args.max_message_mb)], args,
-                                  Path(tmp) / "server.log")
-        try:
-            memory = {"start_mb": rss_mb(proc.pid)}
+        served = ["--model", model, "--max-message-mb", str(args.max_message_mb)]
+        with serve_subprocess(server_args(served, args), Path(tmp) / "server.log") as server:
+            port, pid = server
+            memory = {"start_mb": rss_mb(pid)}
             peak, stop = [memory["start_mb"]], threading.Event()
 
             def sample() -> None:
                 while not stop.wait(0.5):
-                    peak.append(rss_mb(proc.pid))
+                    peak.append(rss_mb(pid))
 
             goods = [{} for _ in range(args.clients)]
             hostile: dict = {}
@@ -154,15 +155,12 @@ def main(argv: list[str] | None = None) -> Path:
                 t.join()
             stop.set()
             threads[-1].join()
-            memory.update(peak_mb=round(max(peak), 1), end_mb=round(rss_mb(proc.pid), 1))
+            memory.update(peak_mb=round(max(peak), 1), end_mb=round(rss_mb(pid), 1))
             with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=30) as reply:
                 health = reply.read().decode().strip()
             after: dict = {}
             good_client(port, 1.0, args.image_size, 1234, after)
-            server_log = (Path(tmp) / "server.log").read_text()
-        finally:
-            proc.terminate()
-            proc.wait(timeout=60)
+        server_log = (Path(tmp) / "server.log").read_text()
     times = [t for g in goods for t in g["times_ms"]]
     soak = {
         "command": "python benchmarks/serve_soak.py " + " ".join(argv if argv is not None else sys.argv[1:]),

@@ -144,9 +144,9 @@ class Pipeline:
         serve = ["--ckpt_path", str(ckpt), *[x for c in CONFIGS for x in ("--config", str(c))],
                  "--noise-seed", str(self.noise_seed())]
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
-        with serve_subprocess(serve, self.out / "served" / "server.log", timeout_s=1800, env=env, cwd=REPO) as port:
+        with serve_subprocess(serve, self.out / "served" / "server.log", timeout_s=1800, env=env, cwd=REPO) as server:
             for task in todo:
-                cmd = [sys.executable, "-m", "experiments.libero_client", "--port", str(port), "--suite", SUITE,
+                cmd = [sys.executable, "-m", "experiments.libero_client", "--port", str(server.port), "--suite", SUITE,
                        "--task", str(task), "--episodes", str(a.episodes), "--out", str(self.served_file(task)),
                        "--image-size", str(a.image_size)]
                 run(cmd + (["--max-steps", str(a.eval_max_steps)] if a.eval_max_steps else []), [])

@@ -5,10 +5,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import re
-import selectors
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -79,27 +75,10 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
 @contextlib.contextmanager
 def _serving(args: list[str], log: Path, timeout_s: float = 300.0) -> Iterator[tuple[int, Path]]:
     """``vjepa-wam serve --port 0 ARGS`` in a subprocess: yields (port, its log file) once it listens."""
-    with open(log, "w") as err:
-        proc = subprocess.Popen([sys.executable, "-m", "vjepa_wam", "serve", "--port", "0", *args],
-                                stdout=subprocess.PIPE, stderr=err, text=True)
-    try:
-        deadline, port = time.monotonic() + timeout_s, None
-        with selectors.DefaultSelector() as sel:
-            sel.register(proc.stdout, selectors.EVENT_READ)
-            while port is None:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"the server did not start (exit {proc.poll()}): {log.read_text()[-3000:]}")
-                if sel.select(timeout=1.0):
-                    match = re.search(r"listening on ws://[\d.]+:(\d+)", proc.stdout.readline())
-                    port = int(match.group(1)) if match else None
-        yield port, log
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+    from vjepa_wam.serve.process import serve_subprocess
+
+    with serve_subprocess(args, log, timeout_s=timeout_s) as server:
+        yield server.port, log
 
 
 @pytest.fixture

@@ -21,10 +21,10 @@ def test_a_server_that_cannot_start_is_one_error_quoting_its_log(tmp_path):
 def test_the_server_answers_on_its_port_and_is_stopped_when_the_block_fails(tmp_path, tiny_layout_checkpoint):
     log = tmp_path / "server.log"
     with pytest.raises(KeyError, match="inside"):
-        with serve_subprocess(["--ckpt_path", str(tiny_layout_checkpoint)], log, timeout_s=900) as port:
-            with PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=30) as client:
+        with serve_subprocess(["--ckpt_path", str(tiny_layout_checkpoint)], log, timeout_s=900) as server:
+            with PolicyClient(f"ws://127.0.0.1:{server.port}", timeout_s=30) as client:
                 assert client.get_server_metadata()["chunk"] == 16
             raise KeyError("inside")
     with pytest.raises(ConnectionError):
-        PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=5)
+        PolicyClient(f"ws://127.0.0.1:{server.port}", timeout_s=5)
     assert "Traceback" not in log.read_text()  # SIGINT: the server's clean exit

@@ -1,7 +1,7 @@
 """``vjepa-wam serve`` in a subprocess: started on a free port, waited for until it listens, stopped on exit.
 
-    with serve_subprocess(["--ckpt_path", "last.ckpt", "--config", "run.yaml"], Path("server.log")) as port:
-        client = PolicyClient(f"ws://127.0.0.1:{port}")
+    with serve_subprocess(["--ckpt_path", "last.ckpt", "--config", "run.yaml"], Path("server.log")) as server:
+        client = PolicyClient(f"ws://127.0.0.1:{server.port}")
 
 The server's log (stderr) goes to ``log``; its one stdout line, ``vjepa-wam serve: listening on ws://HOST:PORT``,
 gives the port.  On leaving the block, also on an error inside it, the server gets SIGINT (its clean shutdown: the
@@ -19,14 +19,22 @@ import sys
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 LISTENING = re.compile(r"listening on ws://[^\s:]+:(\d+)")
 
 
+class Served(NamedTuple):
+    """A listening server: its port, and its process id (for memory readings)."""
+
+    port: int
+    pid: int
+
+
 @contextlib.contextmanager
 def serve_subprocess(args: Sequence[str], log: Path, timeout_s: float = 600.0, stop_s: float = 30.0,
-                     env: Mapping[str, str] | None = None, cwd: Path | None = None) -> Iterator[int]:
-    """Runs ``python -m vjepa_wam serve --port 0 ARGS`` and yields its port once it listens.
+                     env: Mapping[str, str] | None = None, cwd: Path | None = None) -> Iterator[Served]:
+    """Runs ``python -m vjepa_wam serve --port 0 ARGS`` and yields its port and pid once it listens.
 
     Args:
         args: the serve command's arguments (``--port`` is 0: any free port).
@@ -41,7 +49,7 @@ def serve_subprocess(args: Sequence[str], log: Path, timeout_s: float = 600.0, s
     with open(log, "a") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, env=env, cwd=cwd)
     try:
-        yield _port(proc, log, timeout_s)
+        yield Served(_port(proc, log, timeout_s), proc.pid)
     finally:
         _stop(proc, stop_s)
 
