@@ -31,7 +31,7 @@ trainer:
         tasks: ["0", "5"]
         episodes_per_task: 50        # the protocol's 50 fixed init states per task
         env_kwargs: {image_size: 64} # render at the data's size (protocol: 256, resized to 224)
-        num_workers: 1
+        num_workers: 2                # two simulators on the two cores; the policy answers both
         video_episodes: 2
 model:
   init_args:
