@@ -152,3 +152,29 @@ def test_validate_runs_a_libero_task_from_a_tiny_checkpoint(run_fit, tiny_root, 
     (record,) = [json.loads(line) for line in jsonl.read_text().splitlines()]
     assert record["suite"] == "libero_spatial" and record["steps"] == 24 and record["success"] in (True, False)
     assert record["failure_reason"] in ("max_steps", "", None)
+
+
+@pytest.mark.integration
+def test_the_gradient_norm_is_computed_for_the_steps_that_are_logged(run_fit, tiny_root, tmp_path, monkeypatch):
+    """The logged gradient norm costs a norm per parameter: it is computed only on the steps Lightning writes, and
+    written on every one of them."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from vjepa_wam.modules.base import StageModule
+
+    computed, log = [], StageModule.log
+
+    def counting_log(self, name, *args, **kwargs):
+        if name == "train/grad_norm":
+            computed.append(self.global_step)
+        return log(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(StageModule, "log", counting_log)
+    cli = run_fit("configs/tiny/joint.yaml", tiny_root, tmp_path / "runs", "--trainer.max_steps", "6",
+                  "--trainer.log_every_n_steps", "2")
+    events = EventAccumulator(cli.trainer.logger.log_dir)
+    events.Reload()
+    steps = {tag: [s.step for s in events.Scalars(tag)] for tag in ("train/loss", "train/grad_norm")}
+    assert steps["train/grad_norm"] == steps["train/loss"] == [1, 3, 5]
+    assert computed == [1, 3, 5]  # before the optimizer step of steps 1, 3 and 5 only (every step: 0 to 5)
+    assert all(s.value > 0 for s in events.Scalars("train/grad_norm"))

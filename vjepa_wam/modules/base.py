@@ -250,6 +250,9 @@ class StageModule(L.LightningModule):
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
 
     def on_before_optimizer_step(self, optimizer) -> None:
+        connector = getattr(self.trainer, "_logger_connector", None)  # Lightning's; absent: compute every step
+        if connector is not None and not connector.should_update_logs:
+            return  # a step metric is written every log_every_n_steps: the norm costs 4 ms of a 150 ms demo step
         norms = [p.grad.detach().norm() for p in self.parameters() if p.grad is not None]
         if norms:
             self.log("train/grad_norm", torch.stack(norms).norm(), on_step=True, prog_bar=False)
