@@ -172,6 +172,10 @@ class SimEnv(abc.ABC):
 
     spec: EnvSpec
 
+    def __new__(cls, *args: Any, **kwargs: Any) -> SimEnv:
+        load_llvm_users_in_order()  # before any subclass opens its GL context
+        return super().__new__(cls)
+
     @abc.abstractmethod
     def reset(self, seed: int | None = None, init_state: int | None = None, render: bool = True) -> Observation | None:
         """Starts an episode; returns the observation when ``render`` is True, else None."""
@@ -277,8 +281,8 @@ def load_llvm_users_in_order() -> None:
 
     Mesa's llvmpipe (MuJoCo's GL on a CPU) and ``libtriton`` (imported by ``torch._dynamo``, e.g. through
     ``torchvision.ops`` or a policy's first ``torch.compile``) each carry their own LLVM; loading ``libtriton``
-    after Mesa's LLVM is in the process segfaults, the other order works.  Every simulator adapter calls this
-    before it builds its environment, so a script may create an env first and load a policy after it.
+    after Mesa's LLVM is in the process segfaults, the other order works.  :class:`SimEnv` calls this before
+    any adapter is built, so a script may create an env first and load a policy after it.
     """
     if importlib.util.find_spec("triton") is not None:
         importlib.import_module("triton._C.libtriton")

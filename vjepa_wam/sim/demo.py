@@ -46,15 +46,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.sim.base import (
-    EnvSpec,
-    EpisodeSpec,
-    Observation,
-    SimEnv,
-    load_llvm_users_in_order,
-    quat_xyzw_to_axis_angle,
-    select_tasks,
-)
+from vjepa_wam.sim.base import EnvSpec, EpisodeSpec, Observation, SimEnv, quat_xyzw_to_axis_angle, select_tasks
 from vjepa_wam.sim.shift import CATEGORIES, LEVELS, Shift, shift_episodes
 
 TARGETS = ("red", "green")
@@ -119,8 +111,6 @@ def _make_scene(control_hz: int, distractors: int = 0) -> Any:
     shift's scene, ``vjepa_wam.sim.demo_shift``)."""
     import robosuite
     from robosuite.controllers import load_controller_config
-
-    load_llvm_users_in_order()
 
     controller = load_controller_config(default_controller="OSC_POSE")
     scene: dict[str, Any] = {"env_name": "Stack"}

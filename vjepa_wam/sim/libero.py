@@ -38,7 +38,6 @@ from vjepa_wam.sim.base import (
     EpisodeSpec,
     Observation,
     SimEnv,
-    load_llvm_users_in_order,
     quat_xyzw_to_axis_angle,
     select_tasks,
 )
@@ -217,8 +216,6 @@ class LiberoEnv(SimEnv):
     def _build(self) -> tuple[Any, str, np.ndarray]:
         import_libero()
         from libero.libero.envs import OffScreenRenderEnv
-
-        load_llvm_users_in_order()
 
         suite = self._benchmark()
         if not 0 <= self.task_id < suite.n_tasks:

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.sim.base import EpisodeSpec, load_llvm_users_in_order
+from vjepa_wam.sim.base import EpisodeSpec
 from vjepa_wam.sim.libero import LIBERO_CAMERAS, LIBERO_SUITES, LiberoEnv, _package_dir, find_libero_assets, \
     write_path_config
 
@@ -225,8 +225,6 @@ class LiberoPlusEnv(LiberoEnv):
     def _build(self) -> tuple[Any, str, np.ndarray]:
         root = package_root()
         from liberoplus.liberoplus.envs import OffScreenRenderEnv
-
-        load_llvm_users_in_order()
 
         names = read_task_map(root / "benchmark" / TASK_MAP_RELATIVE.name)[self.suite]
         if not 0 <= self.task_id < len(names):

@@ -24,15 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from vjepa_wam.sim.base import (
-    CameraGate,
-    EnvSpec,
-    EpisodeSpec,
-    Observation,
-    SimEnv,
-    load_llvm_users_in_order,
-    select_tasks,
-)
+from vjepa_wam.sim.base import CameraGate, EnvSpec, EpisodeSpec, Observation, SimEnv, select_tasks
 
 _PREFIX, _SUFFIX = "gr1_unified/", "_GR1ArmsAndWaistFourierHands_Env"
 _ARTICULATED = ("PnPCupToDrawerClose", "PnPPotatoToMicrowaveClose", "PnPMilkToMicrowaveClose",
@@ -113,7 +105,6 @@ class RoboCasaGR1Env(SimEnv):
         import gymnasium
         import robocasa_gr1.utils.gym_utils.gymnasium_groot  # noqa: F401  (registers the gr1_unified/* ids)
 
-        load_llvm_users_in_order()
         self._env = gymnasium.make(self.task, enable_render=True)
         self._robosuite = self._env.unwrapped.env
         self._gate = CameraGate(self._robosuite, [p.render_observable])
