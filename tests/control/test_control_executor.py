@@ -30,8 +30,17 @@ def test_control_ensemble_blends_every_stored_prediction_of_a_step_oldest_heavie
     np.testing.assert_allclose(ensemble.action(6), np.full(a, (w[:2] @ [3.0, 7.0]) / w[:2].sum()))  # first expired
     with pytest.raises(ValueError, match="no stored chunk predicts step 10"):
         ensemble.action(10)
-    with pytest.raises(ValueError, match="decay must be >= 0"):
-        TemporalEnsemble(-1.0)
+    with pytest.raises(ValueError, match="decay must be a finite number"):
+        TemporalEnsemble(float("nan"))
+
+
+def test_control_ensemble_with_a_negative_decay_weighs_the_newest_chunk_most():
+    ensemble = TemporalEnsemble(decay=-1.0)
+    ensemble.add(0, np.full((6, 1), 1.0))
+    ensemble.add(2, np.full((6, 1), 3.0))
+    w = np.exp(np.arange(2.0))  # oldest first: 1, e
+    np.testing.assert_allclose(ensemble.action(3), (w @ [1.0, 3.0]) / w.sum())
+    assert ensemble.action(3)[0] > 2.0  # nearer the newer chunk's 3 than the plain mean
 
 
 def step_chunk(request, k: int = 16) -> np.ndarray:

@@ -68,7 +68,8 @@ class ControlConfig:
         delay_steps: inference delay in control steps (asynchronous modes); give this or ``latency_ms``.
         latency_ms: inference latency in milliseconds, turned into steps at ``control_hz``.
         control_hz: control rate for ``latency_ms`` and the One-Euro filter (None: the suite's ``fps``).
-        ensemble_decay: temporal-ensembling weight decay per newer chunk (``*_te`` modes; 0: a plain mean).
+        ensemble_decay: temporal-ensembling weight decay per newer chunk (``*_te`` modes; 0: a plain mean;
+            negative: newer chunks weigh more).
         one_euro: One-Euro filter on the executed actions (None: unfiltered).
         max_guidance: RTC's guidance-weight clip beta (the paper uses 5).
     """
@@ -78,7 +79,7 @@ class ControlConfig:
         "delay_steps": Range(lo=0, integer=True, optional=True, why="control steps; null: latency_ms or 0"),
         "latency_ms": Range(lo=0, optional=True, why="milliseconds; null: delay_steps"),
         "control_hz": Range(lo=0, lo_open=True, optional=True, why="Hz; null: the suite's fps"),
-        "ensemble_decay": Range(lo=0, why="0: a plain mean"),
+        "ensemble_decay": Range(why="0: a plain mean; negative: newer chunks weigh more"),
         "one_euro": Nested(OneEuroConfig),
         "max_guidance": Range(lo=0, why="RTC's guidance-weight clip, 5 in the paper"),
     }

@@ -16,16 +16,17 @@ class TemporalEnsemble:
 
     Every chunk is stored with the control step its row 0 is for (the step of the observation it was computed
     from).  The action for step t is the weighted mean of every stored chunk's prediction for t, weights
-    ``exp(-decay * i)`` with ``i = 0`` the oldest (ACT's convention: older plans count more, which damps a plan
-    that flips between two targets).  Chunks that no longer cover t are dropped.
+    ``exp(-decay * i)`` with ``i = 0`` the oldest (ACT's convention, ``decay > 0``: older plans count more, which
+    damps a plan that flips between two targets; ``decay < 0``: newer plans count more, which shortens the lag of
+    the blend behind the newest plan).  Chunks that no longer cover t are dropped.
 
     Args:
-        decay: the weight decay per newer chunk (0: a plain mean).
+        decay: the weight decay per newer chunk (0: a plain mean; negative: newer chunks weigh more).
     """
 
     def __init__(self, decay: float = 0.1) -> None:
-        if decay < 0:
-            raise ValueError(f"TemporalEnsemble: decay must be >= 0, got {decay}")
+        if not math.isfinite(decay):
+            raise ValueError(f"TemporalEnsemble: decay must be a finite number, got {decay}")
         self.decay = float(decay)
         self._chunks: list[tuple[int, np.ndarray]] = []  # (step of row 0, (K, A)), oldest first
 
