@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.common import machine, write_json
+from experiments.demo import DEMO_CONFIG, _bin, run
 
-ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = {
     "one_process": ["--trainer.devices", "1", "--trainer.strategy", "auto", "--data.init_args.batch_size", "32",
                     "--data.init_args.num_workers", "1"],
@@ -47,13 +46,11 @@ def step_seconds(run_dir: Path, skip: int) -> float:
 
 
 def fit(data: Path, out: Path, steps: int, extra: list[str]) -> None:
-    cmd = [str(Path(sys.executable).parent / "vjepa-wam"), "fit", "--config", str(ROOT / "configs" / "demo.yaml"),
-           "--data.init_args.root", str(data), "--data.init_args.global_batch_size", "32",
-           "--trainer.logger.init_args.save_dir", str(out), "--trainer.max_steps", str(steps),
-           "--trainer.val_check_interval", str(steps), *extra]
-    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
+    """One ``vjepa-wam fit`` of the demo config, through the demo pipeline's own runner (offline, the checkout on
+    the import path)."""
+    run([_bin("vjepa-wam"), "fit", "--config", str(DEMO_CONFIG), "--data.init_args.root", str(data),
+         "--data.init_args.global_batch_size", "32", "--trainer.logger.init_args.save_dir", str(out),
+         "--trainer.max_steps", str(steps), "--trainer.val_check_interval", str(steps), *extra], [])
 
 
 def main(argv: list[str] | None = None) -> dict:
