@@ -2,6 +2,8 @@
 
 * samples/s of the joint-training dataloader in cached mode (latent shards) and online mode (episode
   shards -> uint8 clips), loader only and, for online mode, loader + the tiny frozen encoder on CPU;
+* the cached-mode loader with the shard reader's ``npy_load`` (cached headers) against plain ``np.load``,
+  alternating in one run (``cached_loader_npy_reader``: samples/s and their ratio);
 * measured bytes per sample of tiny latent caches at bf16 / fp16 / fp8, and bytes per sample of every
   registered encoder at the LIBERO geometry (2 views x (1 context + 4 future) tubelets), from token counts;
 * the disk cost of caching all of LIBERO (1,693 demonstrations, ~273k frames) with vjepa2_1_vitl16.
@@ -12,6 +14,7 @@
 from __future__ import annotations
 
 import argparse
+import io
 import math
 import os
 import sys
@@ -19,6 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -76,6 +80,25 @@ def throughput(dm, encoder=None, repeats: int = 2) -> float:
     return best
 
 
+def npy_reader_ab(dm, rounds: int = 3) -> dict:
+    """Cached-mode loader samples/s (in process) with the shard reader's ``npy_load`` and with plain ``np.load`` in
+    its place, alternating in one run (the machine's drift cancels in the ratio); the arrays are the same."""
+    from unittest import mock
+
+    from vjepa_wam.data import latent_cache, streams
+
+    def np_load(data: bytes):
+        return np.load(io.BytesIO(data), allow_pickle=False)
+
+    rows: dict[str, list[float]] = {"npy_load": [], "np_load": []}
+    for _ in range(rounds):
+        rows["npy_load"].append(throughput(dm, repeats=1))
+        with mock.patch.object(streams, "npy_load", np_load), mock.patch.object(latent_cache, "npy_load", np_load):
+            rows["np_load"].append(throughput(dm, repeats=1))
+    ratios = [a / b for a, b in zip(rows["npy_load"], rows["np_load"])]
+    return {"samples_per_s": rows, "ratio_per_round": ratios, "ratio_mean": sum(ratios) / len(ratios)}
+
+
 def prepare(tmp: Path, args: argparse.Namespace, results: dict) -> Path:
     """Synthetic LIBERO-layout dataset + tiny latent caches at every precision; records their sizes."""
     from data_prep.latents import write_latents
@@ -113,8 +136,8 @@ def run(args: argparse.Namespace) -> dict:
     results["loader_samples_per_s"] = {}
     with tempfile.TemporaryDirectory() as tmp:
         root = prepare(Path(tmp), args, results)
-        kwargs = {"root": str(root), "encoder": "vjepa2_1_tiny", "text_encoder": "tiny_text", "chunk": 32,
-                  "batch_size": args.batch_size, "shuffle_buffer": 64, "seed": 0}  # fmt: skip
+        wam = WAMConfig(encoder="vjepa2_1_tiny", text_encoder="tiny_text", chunk=32)
+        kwargs = {"root": str(root), "wam": wam, "batch_size": args.batch_size, "shuffle_buffer": 64, "seed": 0}
         encoder = build_encoder("vjepa2_1_tiny")
         for workers in args.workers:
             dm = {name: JointDataModule(latents=mode, augment=aug, num_workers=workers, **kwargs)
@@ -123,6 +146,8 @@ def run(args: argparse.Namespace) -> dict:
             row = {name: throughput(d) for name, d in dm.items()}
             row["online_plus_tiny_encoder"] = throughput(dm["online"], encoder)
             results["loader_samples_per_s"][f"workers_{workers}"] = row
+            if workers == 0:
+                results["cached_loader_npy_reader"] = npy_reader_ab(dm["cached_bf16"])
     per_sample = token_bytes(wam_of_configs([str(Path(__file__).resolve().parents[1] / "configs" / "libero.yaml")]))
     results["latent_bytes_per_sample_libero_geometry"] = per_sample
     results["libero_cache_estimate"] = libero_estimate(per_sample)

@@ -23,6 +23,7 @@ Shape letters as in ``vjepa_wam/core/constants.py``.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
@@ -74,7 +75,36 @@ def npy_bytes(array: np.ndarray) -> bytes:
 
 
 def npy_load(data: bytes) -> np.ndarray:
+    """The array of one ``.npy`` member: what ``np.load`` returns (a fresh, writable array), faster.
+
+    A shard's records repeat a handful of headers (one per member kind), and parsing one is most of ``np.load``'s
+    cost on small arrays (its header is a Python literal, read by ``ast.literal_eval``): parsed headers are cached.
+    Headers of Fortran order or of object arrays take ``np.load``'s own path.
+    """
+    if data[:6] == b"\x93NUMPY" and data[6] in (1, 2, 3):
+        width = 2 if data[6] == 1 else 4
+        start = 8 + width + int.from_bytes(data[8 : 8 + width], "little")
+        parsed = _npy_header(bytes(data[:start]))
+        if parsed is not None:
+            dtype, shape, count = parsed
+            if len(data) - start == count * dtype.itemsize:
+                return np.frombuffer(data, dtype, count, start).reshape(shape).copy()
     return np.load(io.BytesIO(data), allow_pickle=False)
+
+
+@functools.lru_cache(maxsize=512)
+def _npy_header(header: bytes) -> tuple[np.dtype, tuple[int, ...], int] | None:
+    """(dtype, shape, element count) of an npy header, or None where ``np.load`` must read it."""
+    buf = io.BytesIO(header)
+    version = np.lib.format.read_magic(buf)
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    try:
+        shape, fortran_order, dtype = read(buf)
+    except ValueError:  # a malformed header: np.load raises its own error for it
+        return None
+    if fortran_order or dtype.hasobject or buf.tell() != len(header):
+        return None
+    return dtype, tuple(shape), int(np.prod(shape, dtype=np.int64))
 
 
 def json_bytes(obj: object) -> bytes:
