@@ -21,8 +21,9 @@ a blind control learnt to sweep along the row just above the cubes until it pass
 24, above the seeing policy); with six cells per cube in a 3 x 2 block, 10 cm apart, a blind plan for the
 block's middle reached the middle cells (0.42 against 0.54).  With the default workspace floor, ``FLOOR_M``
 above the table, only the cubes can be hit.
-The expert moves towards the target at the start height and descends once within ``DESCENT_RADIUS_M``
-(a cone): 10-35 steps at 20 Hz; the limit is 80.  ``experiments.demo_gen --noise`` perturbs the executed
+The expert moves towards the target and descends once within ``DESCENT_RADIUS_M`` of it (a cone about as wide
+as the start is high): it comes down while it moves in, and is about 5 cm above the top when 3 cm from the
+target's centre: 9-38 steps at 20 Hz; the limit is 80.  ``experiments.demo_gen --noise`` perturbs the executed
 actions while recording the expert's clean ones (DART-style), so the demonstrations include recoveries.
 
 Like LIBERO: 7-d OSC_POSE delta actions (the expert keeps the gripper closed, +1; rotation deltas 0),
@@ -68,7 +69,10 @@ IK_TOLERANCE = 1e-7  # metres and radians: the start pose's largest error
 IK_ITERATIONS = 50  # damped least squares converges in 3-4 from robosuite's home pose
 # The closed fingers' joint positions: where 20 closing steps of the gripper left them (0.0007-0.0008 m in 6 resets).
 CLOSED_FINGERS = (0.0007, -0.0007)
-DESCENT_RADIUS_M = 0.06  # expert: starts descending this far (horizontally) from the target
+# expert: starts descending this far (horizontally) from the target; the start is about 14 cm above the cubes' tops.
+# With 6 cm the tip arrived over the target 13 cm above its top and came down in place for about 8 steps, and the
+# policies' failures were overshoots: they did not stop in time (docs/experiments.md, 2026-12-24).
+DESCENT_RADIUS_M = 0.14
 HOVER_M = 0.01  # expert: final height of the tip above the target's top face
 FLOOR_M = 0.055  # workspace floor: the tip stays this far above the table (0.5 cm above the cubes)
 CUBE_HALF_M = 0.025  # both cubes 5 cm (the scene's red cube is 4 cm: fewer pixels in the far row)
@@ -269,9 +273,9 @@ class DemoEnv(SimEnv):
                     or self.touching("green"))
 
     def expert_action(self) -> np.ndarray:
-        """Scripted expert (reads privileged state): move towards the target at the start height and descend
-        as it gets closer (a cone: the start height from ``DESCENT_RADIUS_M`` away, just above the top within
-        1 cm), so demonstrations only ever go low near the target and actions vary smoothly with the state."""
+        """Scripted expert (reads privileged state): move towards the target and descend as it gets closer (a
+        cone: the start height from ``DESCENT_RADIUS_M`` away, just above the top within 1 cm), so demonstrations
+        only ever go low near the target and actions vary smoothly with the state."""
         cube, eef = self.cube_position(self.target), self.eef_position()
         top = cube[2] + float(self._cube(self.target).size[2])
         distance = float(np.linalg.norm(cube[:2] - eef[:2]))
