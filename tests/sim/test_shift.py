@@ -17,8 +17,9 @@ from vjepa_wam.sim.demo_shift import DISTRACTOR_CLEARANCE_M
 # FINGERPRINT's frames and states as recorded (fixtures/demo_fingerprint.npz, MuJoCo 3.3.2, robosuite 1.4.0, Mesa
 # llvmpipe through EGL), re-recorded on 2026-12-24 when the start became an inverse-kinematics placement and the arm
 # was drawn with its collision meshes (frames sha256 57b4a1db...; before, e6b2911a..., the task as it was before the
-# shift suite existed), and again on 2026-12-24 when the expert's descent cone widened from 6 to 14 cm (3f1d193c...). They are compared with tolerances, not hashes: two AMD EPYC machines gave the same frames bit
-# for bit but float32 states that differ in their last bits.
+# shift suite existed), and again that day when the expert's descent cone widened from 6 to 14 cm (3f1d193c...).
+# They are compared with tolerances, not hashes: two AMD EPYC machines gave the same frames bit for bit but float32
+# states that differ in their last bits.
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "demo_fingerprint.npz"
 STATE_ATOL = 1e-5  # float32 states of order 1 (m, rad, gripper qpos): a few ulps (1.2e-7) of drift, 1000x below 1 px
 PIXEL_MAX, PIXEL_FRACTION = 8, 0.01  # a last-bit move of a geom may flip edge pixels; more than 1% is a change
