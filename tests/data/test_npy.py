@@ -36,7 +36,7 @@ def test_same_array_as_np_load(array):
     np.testing.assert_array_equal(npy_load(data), array)
 
 
-def test_fortran_order_and_version_2_take_np_loads_path():
+def test_fortran_order_and_format_version_2_read_as_np_load_reads_them():
     fortran = np.asfortranarray(np.arange(6, dtype=np.float32).reshape(2, 3))
     buf = io.BytesIO()
     np.lib.format.write_array(buf, fortran, version=(1, 0))
@@ -49,8 +49,7 @@ def test_fortran_order_and_version_2_take_np_loads_path():
 @pytest.mark.parametrize("cut", [3, 20, -4])
 def test_truncated_or_foreign_bytes_raise_like_np_load(cut):
     data = npy_bytes(np.arange(10, dtype=np.float32))
-    bad = data[:cut] if cut > 0 else data[:cut]
     with pytest.raises(ValueError):
-        npy_load(bad)
+        npy_load(data[:cut])
     with pytest.raises(ValueError):
         npy_load(b"not an npy member at all")

@@ -79,9 +79,9 @@ def npy_load(data: bytes) -> np.ndarray:
 
     A shard's records repeat a handful of headers (one per member kind), and parsing one is most of ``np.load``'s
     cost on small arrays (its header is a Python literal, read by ``ast.literal_eval``): parsed headers are cached.
-    Headers of Fortran order or of object arrays take ``np.load``'s own path.
+    Headers of format version 3 (utf-8), of Fortran order or of object arrays take ``np.load``'s own path.
     """
-    if data[:6] == b"\x93NUMPY" and data[6] in (1, 2, 3):
+    if data[:6] == b"\x93NUMPY" and data[6] in (1, 2):
         width = 2 if data[6] == 1 else 4
         start = 8 + width + int.from_bytes(data[8 : 8 + width], "little")
         parsed = _npy_header(bytes(data[:start]))
@@ -102,7 +102,7 @@ def _npy_header(header: bytes) -> tuple[np.dtype, tuple[int, ...], int] | None:
         shape, fortran_order, dtype = read(buf)
     except ValueError:  # a malformed header: np.load raises its own error for it
         return None
-    if fortran_order or dtype.hasobject or buf.tell() != len(header):
+    if fortran_order or dtype.hasobject:
         return None
     return dtype, tuple(shape), int(np.prod(shape, dtype=np.int64))
 
