@@ -120,6 +120,18 @@ class PickPlaceExpert:
                 best, best_clearance = float(yaw), clearance
         return best
 
+    def fix_yaw(self) -> None:
+        """Chooses the hand's turn for the grasp (:meth:`grasp_yaw`) from the poses of now; the fingers close along the
+        hand's y axis (column 1 of its rotation)."""
+        rot = self._eef()[1]
+        yaw = self.grasp_yaw(rot[:2, 1])
+        c, s = np.cos(yaw), np.sin(yaw)
+        self._target_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ rot
+
+    @property
+    def waypoint(self) -> Waypoint | None:
+        return None if self.done else self.PLAN[self.phase]
+
     @property
     def done(self) -> bool:
         return self.phase >= len(self.PLAN)
@@ -147,10 +159,8 @@ class PickPlaceExpert:
         from robosuite.utils.transform_utils import mat2quat, quat2axisangle
 
         eef, rot = self._eef()
-        if self._target_rot is None:  # the fingers close along the hand's y axis (column 1)
-            yaw = self.grasp_yaw(rot[:2, 1])
-            c, s = np.cos(yaw), np.sin(yaw)
-            self._target_rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ rot
+        if self._target_rot is None:
+            self.fix_yaw()
         if self.done:
             return np.array([0, 0, 0, 0, 0, 0, OPEN])
         wp = self.PLAN[self.phase]
@@ -198,24 +208,45 @@ def draw_scene(env: Any, rng: np.random.Generator) -> dict[str, list[float]]:
     return placed
 
 
+YAW_CHOICES = ("scene", "nominal")
+NOISY_WAYPOINTS = {"above_object": 1.0, "grasp": 0.5, "lift": 1.0, "above_container": 1.0}  # noise scale per phase
+
+
 def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = None,
-               max_steps: int | None = None) -> dict[str, Any]:
+               max_steps: int | None = None, noise: float = 0.0, yaw: str = "scene") -> dict[str, Any]:
     """One expert attempt without rendering: a scene (drawn by :func:`draw_scene` under ``seed``, or the fixed
     init state ``init_state``), the protocol's settling steps, then the expert until success or ``max_steps``
     (the suite's).
 
+    ``noise``: the standard deviation of Gaussian noise added to the translation the expert commands (in action
+    units, a unit being 5 cm) while it moves (half of it on the descent to the grasp, none while the gripper closes
+    or opens); the noisy action is the one executed and recorded, so the demonstrations hold the expert's
+    corrections from states off its own path, as a human's do.  ``yaw``: ``"scene"`` turns the hand by what the
+    drawn scene needs (:meth:`PickPlaceExpert.grasp_yaw`), ``"nominal"`` by what the task's layout before the draw
+    (every object at its region's centre) needs: one turn per task instead of one that flips between scenes.
+
     Returns ``{"success", "states" (T + 1, S) flattened MuJoCo states (the last after the final action),
     "actions" (T, 7), "steps"}``.
     """
+    if yaw not in YAW_CHOICES:
+        raise ValueError(f"yaw={yaw!r}: expected one of {YAW_CHOICES}")
+    if noise < 0:
+        raise ValueError(f"noise={noise}: expected a standard deviation >= 0 (action units)")
     env.reset(seed=seed if seed is not None else env.protocol.seed, init_state=init_state, render=False)
+    expert = PickPlaceExpert(env)
+    if yaw == "nominal":
+        expert.fix_yaw()
     if init_state is None:
         draw_scene(env, np.random.default_rng(seed))
     _settle(env)
-    expert = PickPlaceExpert(env)
+    rng = np.random.default_rng([seed if seed is not None else init_state, 1])
     sim = env.sim
     states, actions, success = [sim.get_state().flatten()], [], False
     for _ in range(max_steps or env.spec.max_steps):
+        scale = NOISY_WAYPOINTS.get(getattr(expert.waypoint, "name", ""), 0.0) * noise
         action = expert.action()
+        if scale > 0:
+            action[:3] = np.clip(action[:3] + rng.normal(0.0, scale, 3), -1.0, 1.0)
         _, success = env.step(action, render=False)
         actions.append(action)
         states.append(sim.get_state().flatten())
@@ -320,7 +351,8 @@ def _load_part(path: Path) -> dict[str, Any]:
 
 
 def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: int = 64,
-                  max_attempts: int | None = None, log=print) -> dict[str, Any]:
+                  max_attempts: int | None = None, log=print, noise: float = 0.0,
+                  yaw: str = "scene") -> dict[str, Any]:
     """Expert attempts on scenes ``SCENE_SEED0, +1, ...`` of one task until ``demos`` successes (or
     ``max_attempts``, default ``8 * demos``); writes ``<task>_demo.hdf5`` and returns the task's summary."""
     from vjepa_wam.sim.libero import LiberoEnv
@@ -341,7 +373,7 @@ def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: i
                 record = _load_part(part)
             else:
                 start = time.monotonic()
-                raw = run_expert(env, seed=seed)
+                raw = run_expert(env, seed=seed, noise=noise, yaw=yaw)
                 record = {"success": raw["success"], "seed": seed, "expert_steps": raw["steps"]}
                 if raw["success"]:
                     record |= play_back(env, raw["states"], raw["actions"])
@@ -378,22 +410,35 @@ def expert_on_init_states(suite: str, task_id: int, episodes: int = 50) -> dict[
 
 
 def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, image_size: int = 64,
-             max_attempts: int | None = None) -> dict[str, Any]:
-    """Every task's file, then ``<out>/libero_expert.json`` (written last: it marks the set finished)."""
+             max_attempts: int | None = None, noise: float = 0.0, yaw: str = "scene",
+             summary: bool = True) -> dict[str, Any]:
+    """Every task's file, then ``<out>/libero_expert.json`` (written last: it marks the set finished; not with
+    ``summary=False``, for one of several processes that each make some of a set's tasks)."""
     from vjepa_wam.sim.worker import select_gl_backend
 
     os.environ.setdefault("MUJOCO_GL", select_gl_backend(sys.executable))
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if demos < 1:
         raise ValueError(f"demos={demos}: expected >= 1 demonstrations per task")
+    if yaw not in YAW_CHOICES or noise < 0:
+        raise ValueError(f"noise={noise}, yaw={yaw!r}: expected noise >= 0 and yaw in {YAW_CHOICES}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tasks = [generate_task(out, suite, t, demos, image_size, max_attempts, log=lambda m: print(m, flush=True))
-             for t in task_ids]
-    summary = {"suite": suite, "image_size": image_size, "demos_per_task": demos, "scene_seed0": SCENE_SEED0,
-               "cap_index": CAP_INDEX, "tasks": tasks}
-    write_json_atomic(out / "libero_expert.json", summary)
-    return summary
+    settings = {"noise": noise, "yaw": yaw}
+    marker = out / ".parts" / "expert.json"  # the attempts kept in one folder are of one expert: never mix two
+    made = json.loads(marker.read_text()) if marker.is_file() else (
+        {"noise": 0.0, "yaw": "scene"} if any((out / ".parts").glob("*/scene_*.npz")) else settings)
+    if made != settings:
+        raise ValueError(f"{out / '.parts'}: its finished attempts were made with --noise {made['noise']} --yaw "
+                         f"{made['yaw']}, not --noise {noise} --yaw {yaw}; use another --out, or those settings")
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(marker, settings)
+    tasks = [generate_task(out, suite, t, demos, image_size, max_attempts, log=lambda m: print(m, flush=True),
+                           noise=noise, yaw=yaw) for t in task_ids]
+    result = {"suite": suite, "image_size": image_size, "demos_per_task": demos, "scene_seed0": SCENE_SEED0,
+              "cap_index": CAP_INDEX, "noise": noise, "yaw": yaw, "tasks": tasks}
+    if summary:
+        write_json_atomic(out / "libero_expert.json", result)
+    return result
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -404,8 +449,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--demos", type=int, default=50, help="successful demonstrations per task")
     ap.add_argument("--image-size", type=int, default=64, help="render side in pixels")
     ap.add_argument("--max-attempts", type=int, default=None, help="scenes tried per task (default 8 x demos)")
+    ap.add_argument("--noise", type=float, default=0.0,
+                    help="std of the Gaussian noise on the commanded translation while moving (action units)")
+    ap.add_argument("--yaw", choices=YAW_CHOICES, default="scene",
+                    help="the grasp's hand turn from the drawn scene or from the task's nominal layout")
+    ap.add_argument("--no-summary", action="store_true",
+                    help="do not write libero_expert.json (one of several processes making one set's tasks)")
     args = ap.parse_args(argv)
-    summary = generate(args.out, args.suite, args.tasks, args.demos, args.image_size, args.max_attempts)
+    summary = generate(args.out, args.suite, args.tasks, args.demos, args.image_size, args.max_attempts,
+                       args.noise, args.yaw, summary=not args.no_summary)
     print(json.dumps(summary, indent=2))
     return summary
 

@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import platform
+import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -94,8 +95,15 @@ class Pipeline:
             return
         a = self.args
         cmd = [sys.executable, "-m", "data_prep.libero_expert", "--out", str(self.raw), "--suite", SUITE,
-               "--tasks", *map(str, a.tasks), "--demos", str(a.demos), "--image-size", str(a.image_size)]
-        run(cmd, [])
+               "--demos", str(a.demos), "--image-size", str(a.image_size), "--noise", str(a.expert_noise),
+               "--yaw", a.expert_yaw]
+        if a.expert_workers > 1 and len(a.tasks) > 1:  # one process per task, then the set from their attempts
+            groups = [a.tasks[i::a.expert_workers] for i in range(min(a.expert_workers, len(a.tasks)))]
+            procs = [subprocess.Popen([*cmd, "--no-summary", "--tasks", *map(str, g)], cwd=REPO) for g in groups]
+            codes = [p.wait() for p in procs]
+            if any(codes):
+                raise RuntimeError(f"expert processes exited with {codes}: see their output above")
+        run([*cmd, "--tasks", *map(str, a.tasks)], [])
 
     def convert(self) -> None:
         p = _protocol_values()
@@ -269,7 +277,9 @@ class Pipeline:
                     "training": "configs/libero_cpu.yaml: tiny predictor and expert, batch 32, "
                                 f"{self.args.max_steps or 'config'} steps, float32 on one CPU",
                     "demonstrations": f"{self.args.demos} scripted-expert demonstrations per task (objects drawn "
-                                      "uniformly in their BDDL regions, scene seeds 1000+) instead of 50 human ones",
+                                      "uniformly in their BDDL regions, scene seeds 1000+; translation noise "
+                                      f"{self.args.expert_noise} while moving, hand turn: {self.args.expert_yaw}) "
+                                      "instead of 50 human ones",
                     "served_images": f"the served run's frames: the {self.args.image_size} px render brought to "
                                      f"{p.model_size} px by the client (openpi's resize_with_pad), then to the "
                                      "encoder's side by the server",
@@ -284,15 +294,17 @@ class Pipeline:
         write_json_atomic(Path(self.args.results), result)
         return result
 
+    def stages(self) -> dict[str, Any]:
+        main = {"expert": (self.expert,), "convert": (self.convert,), "policy": (self.train_eval, "policy"),
+                "served": (self.served,)}
+        controls = {"blind": (self.train_eval, "blind", ["--model.init_args.wam.blind", "true"]),
+                    "swap": (self.swap,), "expert_init": (self.expert_init,)}
+        return main | controls if self.args.controls or self.args.only else main
+
     def run(self) -> dict:
-        self.timed("expert", self.expert)
-        self.timed("convert", self.convert)
-        self.timed("policy", self.train_eval, "policy")
-        self.timed("served", self.served)
-        if self.args.controls:
-            self.timed("blind", self.train_eval, "blind", ["--model.init_args.wam.blind", "true"])
-            self.timed("swap", self.swap)
-            self.timed("expert_init", self.expert_init)
+        stages = self.stages()
+        for name in self.args.only or stages:
+            self.timed(name, *stages[name])
         return self.write_results()
 
 
@@ -301,11 +313,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--out", default=str(REPO / "results" / "libero_cpu"), help="run folder (resumable)")
     ap.add_argument("--tasks", type=int, nargs="+", default=list(TASKS), help=f"{SUITE} task indices")
     ap.add_argument("--demos", type=int, default=50, help="expert demonstrations per task")
+    ap.add_argument("--expert-noise", type=float, default=0.3,
+                    help="the expert's translation noise while moving (action units; 0: none)")
+    ap.add_argument("--expert-yaw", choices=("scene", "nominal"), default="nominal",
+                    help="the grasp's hand turn: per drawn scene, or one per task from its layout")
+    ap.add_argument("--expert-workers", type=int, default=2, help="expert processes (tasks split among them)")
     ap.add_argument("--image-size", type=int, default=IMAGE_SIZE, help="render side (demonstrations and rollouts)")
     ap.add_argument("--max-steps", type=int, default=None, help="training steps (default: configs/libero_cpu.yaml)")
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task (protocol: 50)")
     ap.add_argument("--eval-max-steps", type=int, default=None, help="rollout step limit (default: the suite's)")
     ap.add_argument("--controls", action="store_true", help="also the blind, language-swapped and expert controls")
+    ap.add_argument("--only", nargs="+", default=None, metavar="STAGE",
+                    choices=("expert", "convert", "policy", "served", "blind", "swap", "expert_init"),
+                    help="run only these stages, in this order (each still needs the outputs of those before it): "
+                         "for example a control in a second process while the policy trains")
     ap.add_argument("--results", default=str(REPO / "benchmarks" / "results" / "libero_cpu.json"))
     args = ap.parse_args(argv)
     result = Pipeline(args).run()

@@ -104,3 +104,51 @@ def test_the_expert_succeeds_in_the_real_simulator_and_play_back_reproduces_it()
     # create_dataset.py warns above a state difference of norm 0.01, the bound used here on the arm joints
     assert np.linalg.norm(demo["states"][0][1:8] - raw["states"][CAP_INDEX][1:8]) < 0.01
     assert demo["agentview_rgb"].shape == (len(demo["actions"]), 16, 16, 3)
+
+
+@pytest.mark.integration
+def test_the_noisy_expert_is_seeded_corrects_itself_and_keeps_one_hand_turn_per_task():
+    from data_prep.libero_expert import NOISY_WAYPOINTS, PickPlaceExpert, draw_scene, run_expert
+    from vjepa_wam.sim.libero import LiberoEnv
+
+    env = LiberoEnv("libero_object", 0, image_size=16)
+    env._env.env.hard_reset = False
+    try:
+        noisy = run_expert(env, seed=1000, noise=0.3, yaw="nominal")
+        again = run_expert(env, seed=1000, noise=0.3, yaw="nominal")
+        clean = run_expert(env, seed=1000, noise=0.0, yaw="nominal")
+        # the scene seed draws the noise: the same seed, the same run, up to the physics of a reset without a model
+        # rebuild (measured: 0.0062 at most over the 110 steps); another draw differs by about 0.4 (std 0.3 x 2**0.5)
+        assert noisy["actions"].shape == again["actions"].shape
+        np.testing.assert_allclose(noisy["actions"], again["actions"], atol=0.05)
+        assert noisy["success"] and clean["success"], "the expert fails scene 1000 of libero_object task 0"
+        assert not np.array_equal(noisy["actions"][:20, :3], clean["actions"][:20, :3])
+        # the gripper closes on the same commands: the noise is on the translation only
+        assert set(np.unique(noisy["actions"][:, 6])) <= {-1.0, 1.0}
+        # "nominal": the turn is chosen before the scene is drawn, so two scenes get the same one
+        turns = []
+        for seed in (1000, 1003):
+            env.reset(seed=seed, render=False)
+            expert = PickPlaceExpert(env)
+            expert.fix_yaw()
+            before = expert._target_rot.copy()
+            draw_scene(env, np.random.default_rng(seed))
+            turns.append(before)
+        np.testing.assert_allclose(turns[0], turns[1], atol=1e-6)
+    finally:
+        env.close()
+    assert set(NOISY_WAYPOINTS) <= {w.name for w in PickPlaceExpert.PLAN}
+    with pytest.raises(ValueError, match="noise"):
+        run_expert(None, seed=0, noise=-1.0)
+
+
+def test_a_folder_of_attempts_refuses_another_expert_s_settings(tmp_path):
+    from data_prep.libero_expert import generate
+
+    parts = tmp_path / ".parts" / "some_task"
+    parts.mkdir(parents=True)
+    (parts / "scene_1000.npz").write_bytes(b"")  # an attempt of the expert before settings were recorded
+    with pytest.raises(ValueError, match=r"--noise 0.0 --yaw scene, not --noise 0.3 --yaw nominal"):
+        generate(tmp_path, "libero_object", [0], 1, noise=0.3, yaw="nominal")
+    with pytest.raises(ValueError, match="yaw"):
+        generate(tmp_path, "libero_object", [0], 1, yaw="sideways")

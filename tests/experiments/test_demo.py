@@ -82,20 +82,26 @@ def test_demonstrations_of_another_task_layout_are_refused(demo_data, tmp_path):
 
 
 def test_encoder_sweep_writes_both_tables_and_resumes(demo_data, tmp_path):
+    # a sweep interrupted after its first row: that row is on disk (written as the sweep writes one), the second is
+    # run now; one encoder through latents, fit and validate (each about 90 s here) instead of two
+    done = {"encoder": "vjepa2_1_tiny", "family": "vjepa2_1", "frozen_params_M": "0.5", "latent_dim": "96",
+            "success_demo": "0.5", "episodes": "2", "final_future_loss": "0.25", "train_seconds": "12.0"}
+    sweep.write_rows(tmp_path / "encoder_sweep.csv", [done], sweep.ENCODER_COLUMNS)
     argv = ["encoders", "--encoders", "vjepa2_1_tiny", "dinov2_tiny", "--out", str(tmp_path), "--data", str(demo_data),
             "--max-steps", "2", "--eval-episodes", "1"]
     rows = sweep.main(argv)
     assert [r["encoder"] for r in rows] == ["vjepa2_1_tiny", "dinov2_tiny"]
+    assert not (tmp_path / "encoder_sweep" / "vjepa2_1_tiny").exists()  # the finished row was not re-run
     table = list(csv.DictReader((tmp_path / "encoder_sweep.csv").open()))
+    assert table[0] == done
     assert [r["family"] for r in table] == ["vjepa2_1", "dinov2"] and all(r["final_future_loss"] for r in table)
+    assert float(table[1]["frozen_params_M"]) > 0 and 0.0 <= float(table[1]["success_demo"]) <= 1.0
     md = (tmp_path / "encoder_sweep.md").read_text().splitlines()
     assert sum(line.startswith("| vjepa2_1_tiny") or line.startswith("| dinov2_tiny") for line in md) == 2
     mtime = (tmp_path / "encoder_sweep.csv").stat().st_mtime
     again = sweep.main(argv)  # finished rows are skipped: nothing re-run, nothing rewritten
     assert [r["encoder"] for r in again] == ["vjepa2_1_tiny", "dinov2_tiny"]
     assert (tmp_path / "encoder_sweep.csv").stat().st_mtime == mtime
-
-
 
 
 def test_an_interrupted_fit_is_resumed_not_taken_as_trained(tmp_path, monkeypatch):
