@@ -209,14 +209,17 @@ def draw_scene(env: Any, rng: np.random.Generator) -> dict[str, list[float]]:
 
 
 YAW_CHOICES = ("scene", "nominal")
+SCENE_CHOICES = ("drawn", "reset")
 NOISY_WAYPOINTS = {"above_object": 1.0, "grasp": 0.5, "lift": 1.0, "above_container": 1.0}  # noise scale per phase
 
 
 def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = None,
-               max_steps: int | None = None, noise: float = 0.0, yaw: str = "scene") -> dict[str, Any]:
-    """One expert attempt without rendering: a scene (drawn by :func:`draw_scene` under ``seed``, or the fixed
-    init state ``init_state``), the protocol's settling steps, then the expert until success or ``max_steps``
-    (the suite's).
+               max_steps: int | None = None, noise: float = 0.0, yaw: str = "scene",
+               scenes: str = "drawn") -> dict[str, Any]:
+    """One expert attempt without rendering: a scene (``scenes="drawn"``: drawn by :func:`draw_scene` under
+    ``seed``; ``"reset"``: LIBERO's own reset under ``seed``, which puts every ``libero_object`` object at its
+    region's centre; or the fixed init state ``init_state``), the protocol's settling steps, then the expert until
+    success or ``max_steps`` (the suite's).
 
     ``noise``: the standard deviation of Gaussian noise added to the translation the expert commands (in action
     units, a unit being 5 cm) while it moves (half of it on the descent to the grasp, none while the gripper closes
@@ -228,15 +231,15 @@ def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = No
     Returns ``{"success", "states" (T + 1, S) flattened MuJoCo states (the last after the final action),
     "actions" (T, 7), "steps"}``.
     """
-    if yaw not in YAW_CHOICES:
-        raise ValueError(f"yaw={yaw!r}: expected one of {YAW_CHOICES}")
+    if yaw not in YAW_CHOICES or scenes not in SCENE_CHOICES:
+        raise ValueError(f"yaw={yaw!r}, scenes={scenes!r}: expected yaw in {YAW_CHOICES}, scenes in {SCENE_CHOICES}")
     if noise < 0:
         raise ValueError(f"noise={noise}: expected a standard deviation >= 0 (action units)")
     env.reset(seed=seed if seed is not None else env.protocol.seed, init_state=init_state, render=False)
     expert = PickPlaceExpert(env)
     if yaw == "nominal":
         expert.fix_yaw()
-    if init_state is None:
+    if init_state is None and scenes == "drawn":
         draw_scene(env, np.random.default_rng(seed))
     _settle(env)
     rng = np.random.default_rng([seed if seed is not None else init_state, 1])
@@ -352,7 +355,7 @@ def _load_part(path: Path) -> dict[str, Any]:
 
 def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: int = 64,
                   max_attempts: int | None = None, log=print, noise: float = 0.0,
-                  yaw: str = "scene") -> dict[str, Any]:
+                  yaw: str = "scene", scenes: str = "drawn") -> dict[str, Any]:
     """Expert attempts on scenes ``SCENE_SEED0, +1, ...`` of one task until ``demos`` successes (or
     ``max_attempts``, default ``8 * demos``); writes ``<task>_demo.hdf5`` and returns the task's summary."""
     from vjepa_wam.sim.libero import LiberoEnv
@@ -373,7 +376,7 @@ def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: i
                 record = _load_part(part)
             else:
                 start = time.monotonic()
-                raw = run_expert(env, seed=seed, noise=noise, yaw=yaw)
+                raw = run_expert(env, seed=seed, noise=noise, yaw=yaw, scenes=scenes)
                 record = {"success": raw["success"], "seed": seed, "expert_steps": raw["steps"]}
                 if raw["success"]:
                     record |= play_back(env, raw["states"], raw["actions"])
@@ -411,7 +414,7 @@ def expert_on_init_states(suite: str, task_id: int, episodes: int = 50) -> dict[
 
 def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, image_size: int = 64,
              max_attempts: int | None = None, noise: float = 0.0, yaw: str = "scene",
-             summary: bool = True) -> dict[str, Any]:
+             summary: bool = True, scenes: str = "drawn") -> dict[str, Any]:
     """Every task's file, then ``<out>/libero_expert.json`` (written last: it marks the set finished; not with
     ``summary=False``, for one of several processes that each make some of a set's tasks)."""
     from vjepa_wam.sim.worker import select_gl_backend
@@ -420,22 +423,25 @@ def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, i
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if demos < 1:
         raise ValueError(f"demos={demos}: expected >= 1 demonstrations per task")
-    if yaw not in YAW_CHOICES or noise < 0:
-        raise ValueError(f"noise={noise}, yaw={yaw!r}: expected noise >= 0 and yaw in {YAW_CHOICES}")
+    if yaw not in YAW_CHOICES or noise < 0 or scenes not in SCENE_CHOICES:
+        raise ValueError(f"noise={noise}, yaw={yaw!r}, scenes={scenes!r}: expected noise >= 0, yaw in {YAW_CHOICES}, "
+                         f"scenes in {SCENE_CHOICES}")
     out = Path(out)
-    settings = {"noise": noise, "yaw": yaw}
+    settings = {"noise": noise, "yaw": yaw, "scenes": scenes}
     marker = out / ".parts" / "expert.json"  # the attempts kept in one folder are of one expert: never mix two
     made = json.loads(marker.read_text()) if marker.is_file() else (
         {"noise": 0.0, "yaw": "scene"} if any((out / ".parts").glob("*/scene_*.npz")) else settings)
+    made = {"scenes": "drawn", **made}  # folders made before --scenes existed: drawn scenes
     if made != settings:
         raise ValueError(f"{out / '.parts'}: its finished attempts were made with --noise {made['noise']} --yaw "
-                         f"{made['yaw']}, not --noise {noise} --yaw {yaw}; use another --out, or those settings")
+                         f"{made['yaw']} --scenes {made['scenes']}, not --noise {noise} --yaw {yaw} --scenes {scenes}; "
+                         "use another --out, or those settings")
     marker.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(marker, settings)
     tasks = [generate_task(out, suite, t, demos, image_size, max_attempts, log=lambda m: print(m, flush=True),
-                           noise=noise, yaw=yaw) for t in task_ids]
+                           noise=noise, yaw=yaw, scenes=scenes) for t in task_ids]
     result = {"suite": suite, "image_size": image_size, "demos_per_task": demos, "scene_seed0": SCENE_SEED0,
-              "cap_index": CAP_INDEX, "noise": noise, "yaw": yaw, "tasks": tasks}
+              "cap_index": CAP_INDEX, "noise": noise, "yaw": yaw, "scenes": scenes, "tasks": tasks}
     if summary:
         write_json_atomic(out / "libero_expert.json", result)
     return result
@@ -453,11 +459,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     help="std of the Gaussian noise on the commanded translation while moving (action units)")
     ap.add_argument("--yaw", choices=YAW_CHOICES, default="scene",
                     help="the grasp's hand turn from the drawn scene or from the task's nominal layout")
+    ap.add_argument("--scenes", choices=SCENE_CHOICES, default="drawn",
+                    help="objects drawn uniformly in their BDDL regions, or placed by LIBERO's own reset")
     ap.add_argument("--no-summary", action="store_true",
                     help="do not write libero_expert.json (one of several processes making one set's tasks)")
     args = ap.parse_args(argv)
     summary = generate(args.out, args.suite, args.tasks, args.demos, args.image_size, args.max_attempts,
-                       args.noise, args.yaw, summary=not args.no_summary)
+                       args.noise, args.yaw, summary=not args.no_summary, scenes=args.scenes)
     print(json.dumps(summary, indent=2))
     return summary
 

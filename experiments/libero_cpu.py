@@ -46,6 +46,7 @@ TASKS = (0, 5)  # alphabet soup, tomato sauce -> basket
 ENCODER = "vjepa2_1_tiny_p16_sim"
 VIEWS = ("agentview_rgb", "eye_in_hand_rgb")
 IMAGE_SIZE = 64
+SCENES = {"reset": "LIBERO's own reset", "drawn": "objects drawn uniformly in their BDDL regions"}
 
 
 def _protocol_values() -> dict[str, Any]:
@@ -96,7 +97,7 @@ class Pipeline:
         a = self.args
         cmd = [sys.executable, "-m", "data_prep.libero_expert", "--out", str(self.raw), "--suite", SUITE,
                "--demos", str(a.demos), "--image-size", str(a.image_size), "--noise", str(a.expert_noise),
-               "--yaw", a.expert_yaw]
+               "--yaw", a.expert_yaw, "--scenes", a.expert_scenes]
         if a.expert_workers > 1 and len(a.tasks) > 1:  # one process per task, then the set from their attempts
             groups = [a.tasks[i::a.expert_workers] for i in range(min(a.expert_workers, len(a.tasks)))]
             procs = [subprocess.Popen([*cmd, "--no-summary", "--tasks", *map(str, g)], cwd=REPO) for g in groups]
@@ -153,11 +154,22 @@ class Pipeline:
                  "--noise-seed", str(self.noise_seed())]
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
         with serve_subprocess(serve, self.out / "served" / "server.log", timeout_s=1800, env=env, cwd=REPO) as server:
+            clients = []  # one client process per task, at once: the server batches their requests
             for task in todo:
                 cmd = [sys.executable, "-m", "experiments.libero_client", "--port", str(server.port), "--suite", SUITE,
                        "--task", str(task), "--episodes", str(a.episodes), "--out", str(self.served_file(task)),
                        "--image-size", str(a.image_size)]
-                run(cmd + (["--max-steps", str(a.eval_max_steps)] if a.eval_max_steps else []), [])
+                cmd += ["--max-steps", str(a.eval_max_steps)] if a.eval_max_steps else []
+                print("+", " ".join(cmd), flush=True)
+                clients.append(subprocess.Popen(cmd, cwd=REPO, env=env))
+            try:
+                codes = [c.wait() for c in clients]
+            finally:
+                for c in clients:
+                    if c.poll() is None:
+                        c.kill()
+            if any(codes):
+                raise RuntimeError(f"served clients of tasks {todo} exited with {codes}: see their output above")
 
     def noise_seed(self) -> int:
         """The flow-noise seed of the in-process evaluation (``RolloutEvaluation.noise_seed`` in the config its
@@ -276,8 +288,8 @@ class Pipeline:
                     "text_encoder": "minilm_l6 instead of T5-XXL",
                     "training": "configs/libero_cpu.yaml: tiny predictor and expert, batch 32, "
                                 f"{self.args.max_steps or 'config'} steps, float32 on one CPU",
-                    "demonstrations": f"{self.args.demos} scripted-expert demonstrations per task (objects drawn "
-                                      "uniformly in their BDDL regions, scene seeds 1000+; translation noise "
+                    "demonstrations": f"{self.args.demos} scripted-expert demonstrations per task (scenes: "
+                                      f"{SCENES[self.args.expert_scenes]}, scene seeds 1000+; translation noise "
                                       f"{self.args.expert_noise} while moving, hand turn: {self.args.expert_yaw}) "
                                       "instead of 50 human ones",
                     "served_images": f"the served run's frames: the {self.args.image_size} px render brought to "
@@ -317,6 +329,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
                     help="the expert's translation noise while moving (action units; 0: none)")
     ap.add_argument("--expert-yaw", choices=("scene", "nominal"), default="nominal",
                     help="the grasp's hand turn: per drawn scene, or one per task from its layout")
+    ap.add_argument("--expert-scenes", choices=("drawn", "reset"), default="reset",
+                    help="demonstration scenes: LIBERO's own reset (as its datasets were made) or objects drawn in "
+                         "their BDDL regions")
     ap.add_argument("--expert-workers", type=int, default=2, help="expert processes (tasks split among them)")
     ap.add_argument("--image-size", type=int, default=IMAGE_SIZE, help="render side (demonstrations and rollouts)")
     ap.add_argument("--max-steps", type=int, default=None, help="training steps (default: configs/libero_cpu.yaml)")

@@ -148,7 +148,8 @@ def test_a_folder_of_attempts_refuses_another_expert_s_settings(tmp_path):
     parts = tmp_path / ".parts" / "some_task"
     parts.mkdir(parents=True)
     (parts / "scene_1000.npz").write_bytes(b"")  # an attempt of the expert before settings were recorded
-    with pytest.raises(ValueError, match=r"--noise 0.0 --yaw scene, not --noise 0.3 --yaw nominal"):
+    made, asked = "--noise 0.0 --yaw scene --scenes drawn", "--noise 0.3 --yaw nominal --scenes drawn"
+    with pytest.raises(ValueError, match=f"{made}, not {asked}"):
         generate(tmp_path, "libero_object", [0], 1, noise=0.3, yaw="nominal")
     with pytest.raises(ValueError, match="yaw"):
         generate(tmp_path, "libero_object", [0], 1, yaw="sideways")

@@ -182,13 +182,15 @@ class LiberoEnv(SimEnv):
         max_steps: policy-step limit (default: the suite's protocol value).
         cameras: views to render, model order (``agentview``, ``wrist``: LIBERO's ``robot0_eye_in_hand``).
         instruction: the prompt sent instead of the task's ``task.language`` (the language-swapped control).
+        exec_steps: actions executed from each chunk before the next is asked for (protocol: 16; fewer replans more
+            often, a deviation from the protocol that a results file must name).
     """
 
     protocol = LIBERO_PROTOCOL
 
     def __init__(self, suite: str = "libero_spatial", task_id: int = 0, image_size: int | None = None,
                  max_steps: int | None = None, cameras: Sequence[str] | None = None,
-                 instruction: str | None = None) -> None:
+                 instruction: str | None = None, exec_steps: int | None = None) -> None:
         if suite not in self.protocol.max_steps:
             raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {sorted(self.protocol.max_steps)}")
         p = self.protocol
@@ -198,7 +200,7 @@ class LiberoEnv(SimEnv):
         self.suite, self.task_id = suite, int(task_id)
         self.spec = EnvSpec(cameras=tuple(cameras or p.cameras), image_size=image_size or p.render_size,
                             model_size=p.model_size, state_dim=p.state_dim, action_dim=p.action_dim,
-                            max_steps=max_steps or p.max_steps[suite], exec_steps=p.exec_steps,
+                            max_steps=max_steps or p.max_steps[suite], exec_steps=exec_steps or p.exec_steps,
                             past_offset=p.past_offset, settle_steps=p.settle_steps, settle_action=p.settle_action,
                             binarize_gripper=p.binarize_gripper, gripper_index=-1, fps=p.control_hz)
         self._env, self.instruction, self._init_states = self._build()
