@@ -211,6 +211,15 @@ def draw_scene(env: Any, rng: np.random.Generator) -> dict[str, list[float]]:
 YAW_CHOICES = ("scene", "nominal")
 SCENE_CHOICES = ("drawn", "reset")
 NOISY_WAYPOINTS = {"above_object": 1.0, "grasp": 0.5, "lift": 1.0, "above_container": 1.0}  # noise scale per phase
+LEGACY_SETTINGS = {"noise": 0.0, "yaw": "scene", "scenes": "drawn"}  # attempts kept before settings were recorded
+
+
+def check_settings(noise: float, yaw: str, scenes: str) -> dict[str, Any]:
+    """The expert's settings as one record, or one error naming the bad one."""
+    if yaw not in YAW_CHOICES or scenes not in SCENE_CHOICES or noise < 0:
+        raise ValueError(f"noise={noise}, yaw={yaw!r}, scenes={scenes!r}: expected noise >= 0 (a standard deviation "
+                         f"in action units), yaw in {YAW_CHOICES}, scenes in {SCENE_CHOICES}")
+    return {"noise": noise, "yaw": yaw, "scenes": scenes}
 
 
 def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = None,
@@ -231,10 +240,7 @@ def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = No
     Returns ``{"success", "states" (T + 1, S) flattened MuJoCo states (the last after the final action),
     "actions" (T, 7), "steps"}``.
     """
-    if yaw not in YAW_CHOICES or scenes not in SCENE_CHOICES:
-        raise ValueError(f"yaw={yaw!r}, scenes={scenes!r}: expected yaw in {YAW_CHOICES}, scenes in {SCENE_CHOICES}")
-    if noise < 0:
-        raise ValueError(f"noise={noise}: expected a standard deviation >= 0 (action units)")
+    check_settings(noise, yaw, scenes)
     env.reset(seed=seed if seed is not None else env.protocol.seed, init_state=init_state, render=False)
     expert = PickPlaceExpert(env)
     if yaw == "nominal":
@@ -423,15 +429,13 @@ def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, i
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if demos < 1:
         raise ValueError(f"demos={demos}: expected >= 1 demonstrations per task")
-    if yaw not in YAW_CHOICES or noise < 0 or scenes not in SCENE_CHOICES:
-        raise ValueError(f"noise={noise}, yaw={yaw!r}, scenes={scenes!r}: expected noise >= 0, yaw in {YAW_CHOICES}, "
-                         f"scenes in {SCENE_CHOICES}")
+    settings = check_settings(noise, yaw, scenes)
     out = Path(out)
-    settings = {"noise": noise, "yaw": yaw, "scenes": scenes}
     marker = out / ".parts" / "expert.json"  # the attempts kept in one folder are of one expert: never mix two
-    made = json.loads(marker.read_text()) if marker.is_file() else (
-        {"noise": 0.0, "yaw": "scene"} if any((out / ".parts").glob("*/scene_*.npz")) else settings)
-    made = {"scenes": "drawn", **made}  # folders made before --scenes existed: drawn scenes
+    if marker.is_file():
+        made = LEGACY_SETTINGS | json.loads(marker.read_text())  # a marker from before --scenes: drawn scenes
+    else:
+        made = LEGACY_SETTINGS if any((out / ".parts").glob("*/scene_*.npz")) else settings
     if made != settings:
         raise ValueError(f"{out / '.parts'}: its finished attempts were made with --noise {made['noise']} --yaw "
                          f"{made['yaw']} --scenes {made['scenes']}, not --noise {noise} --yaw {yaw} --scenes {scenes}; "

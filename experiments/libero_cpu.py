@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from data_prep.libero_expert import SCENE_CHOICES, YAW_CHOICES
 from experiments.demo import _bin, _last_checkpoint, convert_and_encode, run, train_and_evaluate
 from vjepa_wam.core.io import write_json_atomic
 
@@ -47,6 +48,23 @@ ENCODER = "vjepa2_1_tiny_p16_sim"
 VIEWS = ("agentview_rgb", "eye_in_hand_rgb")
 IMAGE_SIZE = 64
 SCENES = {"reset": "LIBERO's own reset", "drawn": "objects drawn uniformly in their BDDL regions"}
+STAGES = ("expert", "convert", "policy", "served", "blind", "swap", "expert_init")  # the last three: --controls
+
+
+def _run_at_once(cmds: Sequence[Sequence[str]], env: dict[str, str] | None = None) -> None:
+    """Runs ``cmds`` as processes side by side; raises if one fails (the others are stopped)."""
+    procs = []
+    try:
+        for cmd in cmds:
+            print("+", " ".join(cmd), flush=True)
+            procs.append(subprocess.Popen(list(cmd), cwd=REPO, env=env))
+        codes = [p.wait() for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    if any(codes):
+        raise RuntimeError(f"{len(cmds)} processes run at once exited with {codes}: see their output above")
 
 
 def _protocol_values() -> dict[str, Any]:
@@ -100,10 +118,7 @@ class Pipeline:
                "--yaw", a.expert_yaw, "--scenes", a.expert_scenes]
         if a.expert_workers > 1 and len(a.tasks) > 1:  # one process per task, then the set from their attempts
             groups = [a.tasks[i::a.expert_workers] for i in range(min(a.expert_workers, len(a.tasks)))]
-            procs = [subprocess.Popen([*cmd, "--no-summary", "--tasks", *map(str, g)], cwd=REPO) for g in groups]
-            codes = [p.wait() for p in procs]
-            if any(codes):
-                raise RuntimeError(f"expert processes exited with {codes}: see their output above")
+            _run_at_once([[*cmd, "--no-summary", "--tasks", *map(str, g)] for g in groups])
         run([*cmd, "--tasks", *map(str, a.tasks)], [])
 
     def convert(self) -> None:
@@ -154,22 +169,12 @@ class Pipeline:
                  "--noise-seed", str(self.noise_seed())]
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1"}
         with serve_subprocess(serve, self.out / "served" / "server.log", timeout_s=1800, env=env, cwd=REPO) as server:
-            clients = []  # one client process per task, at once: the server batches their requests
-            for task in todo:
-                cmd = [sys.executable, "-m", "experiments.libero_client", "--port", str(server.port), "--suite", SUITE,
-                       "--task", str(task), "--episodes", str(a.episodes), "--out", str(self.served_file(task)),
-                       "--image-size", str(a.image_size)]
-                cmd += ["--max-steps", str(a.eval_max_steps)] if a.eval_max_steps else []
-                print("+", " ".join(cmd), flush=True)
-                clients.append(subprocess.Popen(cmd, cwd=REPO, env=env))
-            try:
-                codes = [c.wait() for c in clients]
-            finally:
-                for c in clients:
-                    if c.poll() is None:
-                        c.kill()
-            if any(codes):
-                raise RuntimeError(f"served clients of tasks {todo} exited with {codes}: see their output above")
+            limit = ["--max-steps", str(a.eval_max_steps)] if a.eval_max_steps else []
+            # one client process per task, at once: the server batches their requests
+            _run_at_once([[sys.executable, "-m", "experiments.libero_client", "--port", str(server.port), "--suite",
+                           SUITE, "--task", str(task), "--episodes", str(a.episodes), "--out",
+                           str(self.served_file(task)), "--image-size", str(a.image_size), *limit] for task in todo],
+                         env)
 
     def noise_seed(self) -> int:
         """The flow-noise seed of the in-process evaluation (``RolloutEvaluation.noise_seed`` in the config its
@@ -327,9 +332,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--demos", type=int, default=50, help="expert demonstrations per task")
     ap.add_argument("--expert-noise", type=float, default=0.3,
                     help="the expert's translation noise while moving (action units; 0: none)")
-    ap.add_argument("--expert-yaw", choices=("scene", "nominal"), default="nominal",
+    ap.add_argument("--expert-yaw", choices=YAW_CHOICES, default="nominal",
                     help="the grasp's hand turn: per drawn scene, or one per task from its layout")
-    ap.add_argument("--expert-scenes", choices=("drawn", "reset"), default="reset",
+    ap.add_argument("--expert-scenes", choices=SCENE_CHOICES, default="reset",
                     help="demonstration scenes: LIBERO's own reset (as its datasets were made) or objects drawn in "
                          "their BDDL regions")
     ap.add_argument("--expert-workers", type=int, default=2, help="expert processes (tasks split among them)")
@@ -339,7 +344,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--eval-max-steps", type=int, default=None, help="rollout step limit (default: the suite's)")
     ap.add_argument("--controls", action="store_true", help="also the blind, language-swapped and expert controls")
     ap.add_argument("--only", nargs="+", default=None, metavar="STAGE",
-                    choices=("expert", "convert", "policy", "served", "blind", "swap", "expert_init"),
+                    choices=STAGES,
                     help="run only these stages, in this order (each still needs the outputs of those before it): "
                          "for example a control in a second process while the policy trains")
     ap.add_argument("--results", default=str(REPO / "benchmarks" / "results" / "libero_cpu.json"))
