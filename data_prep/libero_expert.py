@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -211,20 +212,26 @@ def draw_scene(env: Any, rng: np.random.Generator) -> dict[str, list[float]]:
 YAW_CHOICES = ("scene", "nominal")
 SCENE_CHOICES = ("drawn", "reset")
 NOISY_WAYPOINTS = {"above_object": 1.0, "grasp": 0.5, "lift": 1.0, "above_container": 1.0}  # noise scale per phase
-LEGACY_SETTINGS = {"noise": 0.0, "yaw": "scene", "scenes": "drawn"}  # attempts kept before settings were recorded
+LABEL_CHOICES = ("executed", "expert")
+# attempts kept before settings were recorded
+LEGACY_SETTINGS = {"noise": 0.0, "yaw": "scene", "scenes": "drawn", "labels": "executed", "correlation": 0.0}
 
 
-def check_settings(noise: float, yaw: str, scenes: str) -> dict[str, Any]:
+def check_settings(noise: float, yaw: str, scenes: str, labels: str = "executed",
+                   correlation: float = 0.0) -> dict[str, Any]:
     """The expert's settings as one record, or one error naming the bad one."""
-    if yaw not in YAW_CHOICES or scenes not in SCENE_CHOICES or noise < 0:
-        raise ValueError(f"noise={noise}, yaw={yaw!r}, scenes={scenes!r}: expected noise >= 0 (a standard deviation "
-                         f"in action units), yaw in {YAW_CHOICES}, scenes in {SCENE_CHOICES}")
-    return {"noise": noise, "yaw": yaw, "scenes": scenes}
+    if (yaw not in YAW_CHOICES or scenes not in SCENE_CHOICES or labels not in LABEL_CHOICES or noise < 0
+            or not 0.0 <= correlation < 1.0):
+        raise ValueError(f"noise={noise}, yaw={yaw!r}, scenes={scenes!r}, labels={labels!r}, "
+                         f"correlation={correlation}: expected noise >= 0 (a standard deviation in action units), "
+                         f"yaw in {YAW_CHOICES}, scenes in {SCENE_CHOICES}, labels in {LABEL_CHOICES}, "
+                         "0 <= correlation < 1")
+    return {"noise": noise, "yaw": yaw, "scenes": scenes, "labels": labels, "correlation": correlation}
 
 
 def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = None,
                max_steps: int | None = None, noise: float = 0.0, yaw: str = "scene",
-               scenes: str = "drawn") -> dict[str, Any]:
+               scenes: str = "drawn", labels: str = "executed", correlation: float = 0.0) -> dict[str, Any]:
     """One expert attempt without rendering: a scene (``scenes="drawn"``: drawn by :func:`draw_scene` under
     ``seed``; ``"reset"``: LIBERO's own reset under ``seed``, which puts every ``libero_object`` object at its
     region's centre; or the fixed init state ``init_state``), the protocol's settling steps, then the expert until
@@ -233,14 +240,21 @@ def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = No
     ``noise``: the standard deviation of Gaussian noise added to the translation the expert commands (in action
     units, a unit being 5 cm) while it moves (half of it on the descent to the grasp, none while the gripper closes
     or opens); the noisy action is the one executed and recorded, so the demonstrations hold the expert's
-    corrections from states off its own path, as a human's do.  ``yaw``: ``"scene"`` turns the hand by what the
+    corrections from states off its own path, as a human's do.  ``correlation``: 0 draws the noise afresh every
+    step (white: the controller averages it out, the runs stay within millimetres of one path); rho in (0, 1) makes
+    it a unit Ornstein-Uhlenbeck process ``u_t = rho u_(t-1) + sqrt(1 - rho^2) e_t`` scaled by ``noise``, a push that
+    lasts about ``1 / (1 - rho)`` steps and moves the arm centimetres off the path, from where the expert brings it
+    back.  ``labels``: what a demonstration stores as its
+    action: ``"executed"``, the noisy command the simulator ran, or ``"expert"``, the expert's own command before the
+    noise (DART's labels: the states are those of the noisy run, the action is the correction the expert would make
+    there; the executed commands are kept as ``executed_actions``).  ``yaw``: ``"scene"`` turns the hand by what the
     drawn scene needs (:meth:`PickPlaceExpert.grasp_yaw`), ``"nominal"`` by what the task's layout before the draw
     (every object at its region's centre) needs: one turn per task instead of one that flips between scenes.
 
     Returns ``{"success", "states" (T + 1, S) flattened MuJoCo states (the last after the final action),
-    "actions" (T, 7), "steps"}``.
+    "actions" (T, 7) executed, "labels" (T, 7) the actions to store, "steps"}``.
     """
-    check_settings(noise, yaw, scenes)
+    check_settings(noise, yaw, scenes, labels, correlation)
     env.reset(seed=seed if seed is not None else env.protocol.seed, init_state=init_state, render=False)
     expert = PickPlaceExpert(env)
     if yaw == "nominal":
@@ -250,24 +264,33 @@ def run_expert(env: Any, *, seed: int | None = None, init_state: int | None = No
     _settle(env)
     rng = np.random.default_rng([seed if seed is not None else init_state, 1])
     sim = env.sim
-    states, actions, success = [sim.get_state().flatten()], [], False
+    states, actions, stored, success = [sim.get_state().flatten()], [], [], False
+    push = rng.normal(size=3) if correlation > 0 else None  # the unit OU process, started stationary
     for _ in range(max_steps or env.spec.max_steps):
         scale = NOISY_WAYPOINTS.get(getattr(expert.waypoint, "name", ""), 0.0) * noise
-        action = expert.action()
-        if scale > 0:
+        command = expert.action()
+        action = command.copy()
+        if push is not None:
+            push = correlation * push + math.sqrt(1.0 - correlation**2) * rng.normal(size=3)
+            if scale > 0:
+                action[:3] = np.clip(action[:3] + scale * push, -1.0, 1.0)
+        elif scale > 0:
             action[:3] = np.clip(action[:3] + rng.normal(0.0, scale, 3), -1.0, 1.0)
         _, success = env.step(action, render=False)
         actions.append(action)
+        stored.append(command if labels == "expert" else action)
         states.append(sim.get_state().flatten())
         if success:
             break
     return {"success": bool(success), "states": np.stack(states), "actions": np.stack(actions),
-            "steps": len(actions)}
+            "labels": np.stack(stored), "steps": len(actions)}
 
 
-def play_back(env: Any, states: np.ndarray, actions: np.ndarray) -> dict[str, Any]:
+def play_back(env: Any, states: np.ndarray, actions: np.ndarray, labels: np.ndarray | None = None) -> dict[str, Any]:
     """Plays a raw demonstration back from ``states[0]`` with the cameras on, recorded as LIBERO's
-    ``create_dataset.py`` records it (module docstring); returns the arrays of one ``data/demo_i``."""
+    ``create_dataset.py`` records it (module docstring); returns the arrays of one ``data/demo_i``.  With ``labels``
+    (the expert's commands before the noise), those are stored as ``actions`` and the executed ones as
+    ``executed_actions``."""
     from robosuite.utils.transform_utils import quat2axisangle
 
     raw = env._env
@@ -275,6 +298,8 @@ def play_back(env: Any, states: np.ndarray, actions: np.ndarray) -> dict[str, An
     env._gate.open = True
     rec: dict[str, list] = {k: [] for k in ("states", "actions", "agentview_rgb", "eye_in_hand_rgb", "gripper_states",
                                             "joint_states", "ee_states", "robot_states")}
+    if labels is not None:
+        rec["executed_actions"] = []
     done = False
     for j, action in enumerate(actions):
         state = env.sim.get_state().flatten()
@@ -282,7 +307,9 @@ def play_back(env: Any, states: np.ndarray, actions: np.ndarray) -> dict[str, An
         if j < CAP_INDEX:
             continue
         rec["states"].append(state)
-        rec["actions"].append(action)
+        rec["actions"].append(action if labels is None else labels[j])
+        if labels is not None:
+            rec["executed_actions"].append(action)
         rec["agentview_rgb"].append(obs["agentview_image"])
         rec["eye_in_hand_rgb"].append(obs["robot0_eye_in_hand_image"])
         rec["gripper_states"].append(obs["robot0_gripper_qpos"])
@@ -336,6 +363,8 @@ def write_libero_file(path: Path, attrs: dict[str, str], demos: list[dict[str, A
             for key in ("agentview_rgb", "eye_in_hand_rgb"):
                 obs.create_dataset(key, data=demo[key], compression="gzip", compression_opts=1)
             g.create_dataset("actions", data=demo["actions"])
+            if "executed_actions" in demo:  # DART labels: the commands the simulator ran (beside LIBERO's keys)
+                g.create_dataset("executed_actions", data=demo["executed_actions"])
             g.create_dataset("states", data=demo["states"])
             g.create_dataset("robot_states", data=demo["robot_states"])
             flags = (np.arange(steps) == steps - 1).astype(np.uint8)
@@ -361,7 +390,8 @@ def _load_part(path: Path) -> dict[str, Any]:
 
 def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: int = 64,
                   max_attempts: int | None = None, log=print, noise: float = 0.0,
-                  yaw: str = "scene", scenes: str = "drawn") -> dict[str, Any]:
+                  yaw: str = "scene", scenes: str = "drawn", labels: str = "executed",
+                  correlation: float = 0.0) -> dict[str, Any]:
     """Expert attempts on scenes ``SCENE_SEED0, +1, ...`` of one task until ``demos`` successes (or
     ``max_attempts``, default ``8 * demos``); writes ``<task>_demo.hdf5`` and returns the task's summary."""
     from vjepa_wam.sim.libero import LiberoEnv
@@ -382,10 +412,12 @@ def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: i
                 record = _load_part(part)
             else:
                 start = time.monotonic()
-                raw = run_expert(env, seed=seed, noise=noise, yaw=yaw, scenes=scenes)
+                raw = run_expert(env, seed=seed, noise=noise, yaw=yaw, scenes=scenes, labels=labels,
+                                 correlation=correlation)
                 record = {"success": raw["success"], "seed": seed, "expert_steps": raw["steps"]}
                 if raw["success"]:
-                    record |= play_back(env, raw["states"], raw["actions"])
+                    record |= play_back(env, raw["states"], raw["actions"],
+                                        raw["labels"] if labels == "expert" else None)
                     record["success"] = record["success"] and raw["success"]
                 record["seconds"] = time.monotonic() - start
                 _save_part(part, record)
@@ -420,7 +452,8 @@ def expert_on_init_states(suite: str, task_id: int, episodes: int = 50) -> dict[
 
 def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, image_size: int = 64,
              max_attempts: int | None = None, noise: float = 0.0, yaw: str = "scene",
-             summary: bool = True, scenes: str = "drawn") -> dict[str, Any]:
+             summary: bool = True, scenes: str = "drawn", labels: str = "executed",
+             correlation: float = 0.0) -> dict[str, Any]:
     """Every task's file, then ``<out>/libero_expert.json`` (written last: it marks the set finished; not with
     ``summary=False``, for one of several processes that each make some of a set's tasks)."""
     from vjepa_wam.sim.worker import select_gl_backend
@@ -429,7 +462,7 @@ def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, i
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     if demos < 1:
         raise ValueError(f"demos={demos}: expected >= 1 demonstrations per task")
-    settings = check_settings(noise, yaw, scenes)
+    settings = check_settings(noise, yaw, scenes, labels, correlation)
     out = Path(out)
     marker = out / ".parts" / "expert.json"  # the attempts kept in one folder are of one expert: never mix two
     if marker.is_file():
@@ -437,15 +470,16 @@ def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, i
     else:
         made = LEGACY_SETTINGS if any((out / ".parts").glob("*/scene_*.npz")) else settings
     if made != settings:
-        raise ValueError(f"{out / '.parts'}: its finished attempts were made with --noise {made['noise']} --yaw "
-                         f"{made['yaw']} --scenes {made['scenes']}, not --noise {noise} --yaw {yaw} --scenes {scenes}; "
-                         "use another --out, or those settings")
+        flags = lambda d: " ".join(f"--{k} {v}" for k, v in d.items())  # noqa: E731
+        raise ValueError(f"{out / '.parts'}: its finished attempts were made with {flags(made)}, not "
+                         f"{flags(settings)}; use another --out, or those settings")
     marker.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(marker, settings)
     tasks = [generate_task(out, suite, t, demos, image_size, max_attempts, log=lambda m: print(m, flush=True),
-                           noise=noise, yaw=yaw, scenes=scenes) for t in task_ids]
+                           noise=noise, yaw=yaw, scenes=scenes, labels=labels, correlation=correlation)
+             for t in task_ids]
     result = {"suite": suite, "image_size": image_size, "demos_per_task": demos, "scene_seed0": SCENE_SEED0,
-              "cap_index": CAP_INDEX, "noise": noise, "yaw": yaw, "scenes": scenes, "tasks": tasks}
+              "cap_index": CAP_INDEX, **settings, "tasks": tasks}
     if summary:
         write_json_atomic(out / "libero_expert.json", result)
     return result
@@ -465,11 +499,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     help="the grasp's hand turn from the drawn scene or from the task's nominal layout")
     ap.add_argument("--scenes", choices=SCENE_CHOICES, default="drawn",
                     help="objects drawn uniformly in their BDDL regions, or placed by LIBERO's own reset")
+    ap.add_argument("--correlation", type=float, default=0.0,
+                    help="the noise's step-to-step correlation rho (0: white; e.g. 0.9: pushes lasting ~10 steps)")
+    ap.add_argument("--labels", choices=LABEL_CHOICES, default="executed",
+                    help="store the executed (noisy) commands as actions, or the expert's own (DART's labels)")
     ap.add_argument("--no-summary", action="store_true",
                     help="do not write libero_expert.json (one of several processes making one set's tasks)")
     args = ap.parse_args(argv)
     summary = generate(args.out, args.suite, args.tasks, args.demos, args.image_size, args.max_attempts,
-                       args.noise, args.yaw, summary=not args.no_summary, scenes=args.scenes)
+                       args.noise, args.yaw, summary=not args.no_summary, scenes=args.scenes,
+                       labels=args.labels, correlation=args.correlation)
     print(json.dumps(summary, indent=2))
     return summary
 

@@ -7,7 +7,8 @@ What openpi's example does, and where it happens here:
   evaluation worker builds it): the task's fixed init state ``i`` for episode ``i``, seed 7, the 10 settling steps
   with the no-op action ``[0, 0, 0, 0, 0, 0, -1]``, the suite's max steps, success = LIBERO's done flag;
 * the episode loop: ``vjepa_wam.sim.base.run_episode``, the in-process evaluation's own (so the two runs differ only
-  where the client does): a chunk requested every ``exec_steps`` (16 of 32) steps, its first 16 actions executed,
+  where the client does): a chunk requested every ``exec_steps`` (16 of 32; ``--replan-steps``, openpi's
+  ``replan_steps``) steps, its first ``exec_steps`` actions executed,
   the gripper command binarized (``LIBERO_PROTOCOL.binarize_gripper``; openpi's example sends it on as it is);
 * the observation: ``observation/image`` (agentview) and ``observation/wrist_image``, rotated 180 degrees
   (robosuite renders upside down: the adapter's ``img[::-1, ::-1]``, openpi's own), each brought to 224 px by
@@ -82,14 +83,14 @@ def served_episodes(suite: str, task: int, episodes: int) -> list[EpisodeSpec]:
 
 
 def run_client(url: str, suite: str, task: int, episodes: int, out: str, image_size: int | None = None,
-               max_steps: int | None = None) -> list[dict]:
+               max_steps: int | None = None, replan_steps: int | None = None) -> list[dict]:
     """Runs the task's episodes not yet in ``out`` against the server at ``url``; returns every record of them."""
     wanted = served_episodes(suite, task, episodes)
     done = {r["episode_id"] for r in latest_records(read_results(out)) if not is_lost(r)}
     todo = [e for e in wanted if e.episode_id not in done]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     if todo:
-        env = LiberoEnv(suite, task, image_size=image_size, max_steps=max_steps)
+        env = LiberoEnv(suite, task, image_size=image_size, max_steps=max_steps, exec_steps=replan_steps)
         try:
             with PolicyClient(url, replan_steps=env.spec.exec_steps) as client:
                 for episode in todo:
@@ -117,11 +118,14 @@ def main(argv: Sequence[str] | None = None) -> list[dict]:
     ap.add_argument("--out", required=True, help="results JSONL (appended; a rerun resumes)")
     ap.add_argument("--image-size", type=int, default=None, help="render side (default: the protocol's 256)")
     ap.add_argument("--max-steps", type=int, default=None, help="policy-step limit (default: the suite's)")
+    ap.add_argument("--replan-steps", type=int, default=None,
+                    help="actions executed from each chunk before the next request (openpi's replan_steps; default: "
+                         f"the protocol's {LIBERO_PROTOCOL.exec_steps})")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error(f"--episodes must be >= 1, got {args.episodes}")
     return run_client(f"ws://{args.host}:{args.port}", args.suite, args.task, args.episodes, args.out,
-                      args.image_size, args.max_steps)
+                      args.image_size, args.max_steps, args.replan_steps)
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from data_prep.libero_expert import SCENE_CHOICES, YAW_CHOICES
+from data_prep.libero_expert import LABEL_CHOICES, SCENE_CHOICES, YAW_CHOICES
 from experiments.demo import _bin, _last_checkpoint, convert_and_encode, run, train_and_evaluate
 from vjepa_wam.core.io import write_json_atomic
 
@@ -47,7 +47,9 @@ TASKS = (0, 5)  # alphabet soup, tomato sauce -> basket
 ENCODER = "vjepa2_1_tiny_p16_sim"
 VIEWS = ("agentview_rgb", "eye_in_hand_rgb")
 IMAGE_SIZE = 64
+EXEC_STEPS = 4  # the protocol's 16 executed open loop fails on scripted demonstrations (docs/libero_cpu.md)
 SCENES = {"reset": "LIBERO's own reset", "drawn": "objects drawn uniformly in their BDDL regions"}
+LABELS = {"expert": "the expert's commands before the noise (DART)", "executed": "the executed, noisy commands"}
 STAGES = ("expert", "convert", "policy", "served", "blind", "swap", "expert_init")  # the last three: --controls
 
 
@@ -101,7 +103,7 @@ class Pipeline:
                 f"--trainer.callbacks.episodes_per_task={self.args.episodes}"]
 
     def env_kwargs(self, instruction: str | None = None) -> str:
-        kwargs: dict[str, Any] = {"image_size": self.args.image_size}
+        kwargs: dict[str, Any] = {"image_size": self.args.image_size, "exec_steps": self.args.exec_steps}
         if self.args.eval_max_steps:
             kwargs["max_steps"] = self.args.eval_max_steps
         if instruction is not None:
@@ -115,7 +117,8 @@ class Pipeline:
         a = self.args
         cmd = [sys.executable, "-m", "data_prep.libero_expert", "--out", str(self.raw), "--suite", SUITE,
                "--demos", str(a.demos), "--image-size", str(a.image_size), "--noise", str(a.expert_noise),
-               "--yaw", a.expert_yaw, "--scenes", a.expert_scenes]
+               "--yaw", a.expert_yaw, "--scenes", a.expert_scenes, "--labels", a.expert_labels,
+               "--correlation", str(a.expert_correlation)]
         if a.expert_workers > 1 and len(a.tasks) > 1:  # one process per task, then the set from their attempts
             groups = [a.tasks[i::a.expert_workers] for i in range(min(a.expert_workers, len(a.tasks)))]
             _run_at_once([[*cmd, "--no-summary", "--tasks", *map(str, g)] for g in groups])
@@ -173,7 +176,8 @@ class Pipeline:
             # one client process per task, at once: the server batches their requests
             _run_at_once([[sys.executable, "-m", "experiments.libero_client", "--port", str(server.port), "--suite",
                            SUITE, "--task", str(task), "--episodes", str(a.episodes), "--out",
-                           str(self.served_file(task)), "--image-size", str(a.image_size), *limit] for task in todo],
+                           str(self.served_file(task)), "--image-size", str(a.image_size), "--replan-steps",
+                           str(a.exec_steps), *limit] for task in todo],
                          env)
 
     def noise_seed(self) -> int:
@@ -283,9 +287,14 @@ class Pipeline:
             "protocol": {
                 "init_states": "the task's fixed init states 0..episodes-1", "seed": p.seed,
                 "settle_steps": p.settle_steps, "max_steps": self.args.eval_max_steps or p.max_steps[SUITE],
-                "chunk": p.chunk, "exec_steps": p.exec_steps, "success": "LIBERO's done flag (goal predicates)",
+                "chunk": p.chunk, "exec_steps": self.args.exec_steps, "success": "LIBERO's done flag (goal predicates)",
                 "episodes_per_task": self.args.episodes,
                 "deviations": {
+                    **({"exec_steps": f"{self.args.exec_steps} of each {p.chunk}-step chunk executed before the next "
+                                      f"request (protocol {p.exec_steps}): on these scripted demonstrations a "
+                                      "state-only chunk policy succeeded 19 of 20 episodes replanning every 4 steps "
+                                      "and 0 of 20 every 16 (docs/experiments.md); openpi's LIBERO client replans "
+                                      "every 5"} if self.args.exec_steps != p.exec_steps else {}),
                     "render_size": f"{self.args.image_size} px, the demonstrations' size (protocol 256, resized to "
                                    "224): a 2-camera render costs ~0.3 s on this CPU at any size, and the tiny "
                                    "encoder reads 64 px",
@@ -295,7 +304,9 @@ class Pipeline:
                                 f"{self.args.max_steps or 'config'} steps, float32 on one CPU",
                     "demonstrations": f"{self.args.demos} scripted-expert demonstrations per task (scenes: "
                                       f"{SCENES[self.args.expert_scenes]}, scene seeds 1000+; translation noise "
-                                      f"{self.args.expert_noise} while moving, hand turn: {self.args.expert_yaw}) "
+                                      f"{self.args.expert_noise} while moving, correlation "
+                                      f"{self.args.expert_correlation}, stored actions: "
+                                      f"{LABELS[self.args.expert_labels]}, hand turn: {self.args.expert_yaw}) "
                                       "instead of 50 human ones",
                     "served_images": f"the served run's frames: the {self.args.image_size} px render brought to "
                                      f"{p.model_size} px by the client (openpi's resize_with_pad), then to the "
@@ -337,10 +348,18 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--expert-scenes", choices=SCENE_CHOICES, default="reset",
                     help="demonstration scenes: LIBERO's own reset (as its datasets were made) or objects drawn in "
                          "their BDDL regions")
+    ap.add_argument("--expert-correlation", type=float, default=0.0,
+                    help="the noise's step-to-step correlation (0: white noise, which the controller averages out)")
+    ap.add_argument("--expert-labels", choices=LABEL_CHOICES, default="expert",
+                    help="the actions the demonstrations store: the expert's own commands before the noise (DART's "
+                         "labels) or the executed ones")
     ap.add_argument("--expert-workers", type=int, default=2, help="expert processes (tasks split among them)")
     ap.add_argument("--image-size", type=int, default=IMAGE_SIZE, help="render side (demonstrations and rollouts)")
     ap.add_argument("--max-steps", type=int, default=None, help="training steps (default: configs/libero_cpu.yaml)")
     ap.add_argument("--episodes", type=int, default=50, help="evaluation episodes per task (protocol: 50)")
+    ap.add_argument("--exec-steps", type=int, default=EXEC_STEPS,
+                    help="actions executed from each 32-step chunk before the next is asked for, in process and served "
+                         "(protocol: 16; see docs/libero_cpu.md for why the pipeline replans sooner)")
     ap.add_argument("--eval-max-steps", type=int, default=None, help="rollout step limit (default: the suite's)")
     ap.add_argument("--controls", action="store_true", help="also the blind, language-swapped and expert controls")
     ap.add_argument("--only", nargs="+", default=None, metavar="STAGE",

@@ -41,6 +41,7 @@ def _attrs(bddl_path: Path) -> dict[str, str]:
 
 def test_the_layout_is_create_dataset_s_and_converts_to_what_was_recorded(tmp_path):
     demos = [_recorded(12, 0), _recorded(9, 1)]
+    demos[1]["executed_actions"] = demos[1]["actions"] + 0.1  # DART labels: the executed commands beside them
     src = tmp_path / "raw"
     src.mkdir()
     path = src / f"{TASK}_demo.hdf5"
@@ -51,6 +52,8 @@ def test_the_layout_is_create_dataset_s_and_converts_to_what_was_recorded(tmp_pa
                 "env_args", "num_demos", "total"} <= set(data.attrs)
         assert (data.attrs["num_demos"], data.attrs["total"]) == (2, 21)
         assert set(data["demo_0"]) == {"actions", "states", "robot_states", "rewards", "dones", "obs"}
+        assert set(data["demo_1"]) == set(data["demo_0"]) | {"executed_actions"}
+        np.testing.assert_array_equal(data["demo_1/executed_actions"][()], demos[1]["executed_actions"])
         assert set(data["demo_0/obs"]) == {"agentview_rgb", "eye_in_hand_rgb", "gripper_states", "joint_states",
                                            "ee_states", "ee_pos", "ee_ori"}
         assert data["demo_1/dones"][()].tolist() == [0] * 8 + [1] and data["demo_1"].attrs["num_samples"] == 9
@@ -115,7 +118,7 @@ def test_the_noisy_expert_is_seeded_corrects_itself_and_keeps_one_hand_turn_per_
     env._env.env.hard_reset = False
     try:
         noisy = run_expert(env, seed=1000, noise=0.3, yaw="nominal")
-        again = run_expert(env, seed=1000, noise=0.3, yaw="nominal")
+        again = run_expert(env, seed=1000, noise=0.3, yaw="nominal", labels="expert")
         clean = run_expert(env, seed=1000, noise=0.0, yaw="nominal")
         # the scene seed draws the noise: the same seed, the same run, up to the physics of a reset without a model
         # rebuild (measured: 0.0062 at most over the 110 steps); another draw differs by about 0.4 (std 0.3 x 2**0.5)
@@ -123,6 +126,22 @@ def test_the_noisy_expert_is_seeded_corrects_itself_and_keeps_one_hand_turn_per_
         np.testing.assert_allclose(noisy["actions"], again["actions"], atol=0.05)
         assert noisy["success"] and clean["success"], "the expert fails scene 1000 of libero_object task 0"
         assert not np.array_equal(noisy["actions"][:20, :3], clean["actions"][:20, :3])
+        # stored actions: the executed ones by default; DART's labels are the commands before the noise, which
+        # differ on the steps that move (by the noise drawn there) and equal the executed ones elsewhere
+        np.testing.assert_array_equal(noisy["labels"], noisy["actions"])
+        np.testing.assert_array_equal(clean["labels"], clean["actions"])
+        moved = np.abs(again["labels"][:, :3] - again["actions"][:, :3]).max(1) > 0
+        assert 0.5 < moved.mean() < 1.0 and np.abs(again["labels"][:, :3]).max() <= 1.0
+        np.testing.assert_array_equal(again["labels"][:, 3:], again["actions"][:, 3:])
+        # correlated noise: the executed-minus-commanded translation follows u_t = rho u_(t-1) + ..., so its lag-1
+        # autocorrelation is about rho (0.9), where white noise's is about 0
+        pushed = run_expert(env, seed=1000, noise=0.3, yaw="nominal", labels="expert", correlation=0.9)
+        lag1 = []
+        for run in (again, pushed):
+            d = run["actions"][:, :3] - run["labels"][:, :3]
+            d = d[np.abs(d).max(1) > 0]  # the moving steps (the noise is off while the gripper closes or opens)
+            lag1.append(np.mean([np.corrcoef(d[:-1, i], d[1:, i])[0, 1] for i in range(3)]))
+        assert abs(lag1[0]) < 0.3 and lag1[1] > 0.6, lag1
         # the gripper closes on the same commands: the noise is on the translation only
         assert set(np.unique(noisy["actions"][:, 6])) <= {-1.0, 1.0}
         # "nominal": the turn is chosen before the scene is drawn, so two scenes get the same one
@@ -148,8 +167,11 @@ def test_a_folder_of_attempts_refuses_another_expert_s_settings(tmp_path):
     parts = tmp_path / ".parts" / "some_task"
     parts.mkdir(parents=True)
     (parts / "scene_1000.npz").write_bytes(b"")  # an attempt of the expert before settings were recorded
-    made, asked = "--noise 0.0 --yaw scene --scenes drawn", "--noise 0.3 --yaw nominal --scenes drawn"
+    made = "--noise 0.0 --yaw scene --scenes drawn --labels executed --correlation 0.0"
+    asked = "--noise 0.3 --yaw nominal --scenes drawn --labels executed --correlation 0.0"
     with pytest.raises(ValueError, match=f"{made}, not {asked}"):
         generate(tmp_path, "libero_object", [0], 1, noise=0.3, yaw="nominal")
     with pytest.raises(ValueError, match="yaw"):
         generate(tmp_path, "libero_object", [0], 1, yaw="sideways")
+    with pytest.raises(ValueError, match="labels"):
+        generate(tmp_path, "libero_object", [0], 1, labels="noisy")

@@ -31,6 +31,8 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
                                                             "basket", 2)
     assert 0 < row["expert_success"] <= 1 and row["episodes"] == 1 and row["success"] in (0.0, 1.0)
     assert result["protocol"]["seed"] == 7 and result["protocol"]["settle_steps"] == 10
+    # the pipeline replans every 4 steps, in process and served, and names it as a deviation from the protocol's 16
+    assert result["protocol"]["exec_steps"] == 4 and "exec_steps" in result["protocol"]["deviations"]
     assert {"expert", "convert", "policy", "served"} <= set(result["stage_seconds"])
     # the served evaluation: the same episodes, records of the same fields, its outcome compared per init state
     (in_process,) = [read_results(p) for p in (out / "policy" / "runs").glob("*/version_*/rollouts/*/episodes.jsonl")]
@@ -58,6 +60,9 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
             np.testing.assert_array_equal(stored[demo]["agentview_rgb"], recorded["agentview_rgb"])
             np.testing.assert_array_equal(episode.frames["agentview"], recorded["agentview_rgb"][:-1, ::-1, ::-1])
             np.testing.assert_allclose(episode.actions, recorded["actions"][1:], rtol=0, atol=1e-6)
+            # DART's labels: the stored actions are the expert's commands, the executed (noisy) ones are kept beside
+            assert not np.array_equal(recorded["executed_actions"], recorded["actions"])
+            np.testing.assert_array_equal(recorded["executed_actions"][:, 3:], recorded["actions"][:, 3:])
         assert episode.instructions == [row["language"]]
     # what the rollouts show the policy in a recorded state is what training read for it: frame j of a converted
     # episode is the observation of the state before its action j (the file's states[j + 1]: the file's first step
