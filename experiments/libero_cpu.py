@@ -276,7 +276,9 @@ class Pipeline:
                 "success": policy and policy["success"], "ci95": policy and policy["ci95"],
                 "episodes": policy and policy["episodes"],
                 "blind": blind and blind["success"], "blind_ci95": blind and blind["ci95"],
+                "blind_episodes": blind and blind["episodes"],  # a control stopped early shows it here
                 "language_swapped": swap and swap["success"], "language_swapped_ci95": swap and swap["ci95"],
+                "language_swapped_episodes": swap and swap["episodes"],
                 "swapped_prompt": self.swapped_prompts()[str(task)],
                 "served_success": served and served["success"], "served_ci95": served and served["ci95"],
                 "served_episodes": served and served["episodes"], "served_differs": self.served_differs(task),
