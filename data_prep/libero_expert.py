@@ -388,12 +388,11 @@ def _load_part(path: Path) -> dict[str, Any]:
     return record
 
 
-def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: int = 64,
-                  max_attempts: int | None = None, log=print, noise: float = 0.0,
-                  yaw: str = "scene", scenes: str = "drawn", labels: str = "executed",
-                  correlation: float = 0.0) -> dict[str, Any]:
+def generate_task(out: Path, suite: str, task_id: int, demos: int, settings: dict[str, Any], image_size: int = 64,
+                  max_attempts: int | None = None, log=print) -> dict[str, Any]:
     """Expert attempts on scenes ``SCENE_SEED0, +1, ...`` of one task until ``demos`` successes (or
-    ``max_attempts``, default ``8 * demos``); writes ``<task>_demo.hdf5`` and returns the task's summary."""
+    ``max_attempts``, default ``8 * demos``) under ``settings`` (:func:`check_settings`' record, the keyword
+    arguments of :func:`run_expert`); writes ``<task>_demo.hdf5`` and returns the task's summary."""
     from vjepa_wam.sim.libero import LiberoEnv
 
     env = LiberoEnv(suite, task_id, image_size=image_size)
@@ -412,12 +411,11 @@ def generate_task(out: Path, suite: str, task_id: int, demos: int, image_size: i
                 record = _load_part(part)
             else:
                 start = time.monotonic()
-                raw = run_expert(env, seed=seed, noise=noise, yaw=yaw, scenes=scenes, labels=labels,
-                                 correlation=correlation)
+                raw = run_expert(env, seed=seed, **settings)
                 record = {"success": raw["success"], "seed": seed, "expert_steps": raw["steps"]}
                 if raw["success"]:
                     record |= play_back(env, raw["states"], raw["actions"],
-                                        raw["labels"] if labels == "expert" else None)
+                                        raw["labels"] if settings["labels"] == "expert" else None)
                     record["success"] = record["success"] and raw["success"]
                 record["seconds"] = time.monotonic() - start
                 _save_part(part, record)
@@ -470,14 +468,13 @@ def generate(out: str | Path, suite: str, task_ids: Sequence[int], demos: int, i
     else:
         made = LEGACY_SETTINGS if any((out / ".parts").glob("*/scene_*.npz")) else settings
     if made != settings:
-        flags = lambda d: " ".join(f"--{k} {v}" for k, v in d.items())  # noqa: E731
-        raise ValueError(f"{out / '.parts'}: its finished attempts were made with {flags(made)}, not "
-                         f"{flags(settings)}; use another --out, or those settings")
+        made_flags, asked_flags = (" ".join(f"--{k} {v}" for k, v in d.items()) for d in (made, settings))
+        raise ValueError(f"{out / '.parts'}: its finished attempts were made with {made_flags}, not "
+                         f"{asked_flags}; use another --out, or those settings")
     marker.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(marker, settings)
-    tasks = [generate_task(out, suite, t, demos, image_size, max_attempts, log=lambda m: print(m, flush=True),
-                           noise=noise, yaw=yaw, scenes=scenes, labels=labels, correlation=correlation)
-             for t in task_ids]
+    tasks = [generate_task(out, suite, t, demos, settings, image_size, max_attempts,
+                           log=lambda m: print(m, flush=True)) for t in task_ids]
     result = {"suite": suite, "image_size": image_size, "demos_per_task": demos, "scene_seed0": SCENE_SEED0,
               "cap_index": CAP_INDEX, **settings, "tasks": tasks}
     if summary:
