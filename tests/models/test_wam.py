@@ -145,3 +145,27 @@ def test_overfitting_one_tiny_batch_lowers_both_losses_10x():
     last = model.loss(batch, generator=torch.Generator().manual_seed(0))
     assert last.action.item() < a0 / 10, (a0, last.action.item())
     assert last.future.item() < f0 / 10, (f0, last.future.item())
+
+
+def test_chunk_time_padding_never_reaches_the_velocity_only_the_loss():
+    """A training sample near its episode's end (rows past the end masked) gets the velocity an inference decision
+    (no mask) gets: the padding would tell the model how far the demonstration's end is, which inference never
+    knows.  A dimension that is invalid at every step still reaches the input (the per-dimension valid mask)."""
+    model = tiny_wam().double()
+    randomize_zero_inits(model)
+    batch = {k: (v.double() if v.is_floating_point() else v) for k, v in tiny_batch(model).items()}
+    expert = model.expert
+    pred = model.predictor(batch[K.CONTEXT_LATENTS], batch[K.TEXT_TOKENS], batch[K.TEXT_MASK], batch[K.STATE])
+    cond = expert.condition_kv(expert.prompt_kv(batch[K.TEXT_TOKENS], batch[K.TEXT_MASK]), batch[K.STATE])
+    noisy, tau = torch.randn(3, CHUNK, ACTION_DIM, dtype=torch.float64), torch.full((3,), 0.4, dtype=torch.float64)
+    padded = batch[K.ACTION_MASK]
+    assert not padded[1].all()  # sample 1 ends inside its chunk
+    free = expert(noisy, tau, pred.interface, cond, None)
+    torch.testing.assert_close(expert(noisy, tau, pred.interface, cond, padded), free, rtol=0, atol=0)
+    one_dim_off = torch.ones_like(padded)
+    one_dim_off[:, :, -1] = False
+    assert not torch.allclose(expert(noisy, tau, pred.interface, cond, one_dim_off), free)
+    loss_padded = model.loss(batch, generator=torch.Generator().manual_seed(0)).action
+    full = {**batch, K.ACTION_MASK: torch.ones_like(padded)}
+    loss_full = model.loss(full, generator=torch.Generator().manual_seed(0)).action
+    assert not torch.isclose(loss_padded, loss_full)  # the loss still ignores the padded rows

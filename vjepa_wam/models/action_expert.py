@@ -64,6 +64,17 @@ def timestep_embedding(tau_B: torch.Tensor, dim: int, scale: float = 1000.0) -> 
     return torch.cat([args.cos(), args.sin()], dim=-1)
 
 
+def valid_dims(action_mask_BKA: torch.Tensor) -> torch.Tensor:
+    """The input's mask channel: per action dimension, valid at any chunk step, the same at every step (B, K, A).
+
+    The chunk's time padding (rows past an episode's end) belongs to the loss alone.  Fed to the model it tells a
+    training sample how many steps remain before its demonstration ends, a cue no decision at inference has (there
+    the mask is all ones): LIBERO demonstrations end at the success, so a policy trained with it learned to release
+    the object when the padding said the end was near, and at inference, never seeing padding, never released.
+    """
+    return action_mask_BKA.any(dim=1, keepdim=True).expand_as(action_mask_BKA)
+
+
 def rms_norm(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return F.rms_norm(x, (x.shape[-1],), eps=eps)
 
@@ -165,10 +176,14 @@ class ActionExpert(nn.Module):
 
         The one evaluation of the velocity field: training, ``predict_actions``' Euler loop, the optimized core and
         guided samplers all call it.  Differentiable in ``noisy_BKA`` (the context is read, never written).
+        ``action_mask_BKA`` (training) enters the input as :func:`valid_dims`: its time padding does not.
         """
         if len(context.joint) != len(self.blocks):
             raise ValueError(f"interface has {len(context.joint)} layers, the expert has {len(self.blocks)}")
-        mask = torch.ones_like(noisy_BKA) if action_mask_BKA is None else action_mask_BKA.to(noisy_BKA.dtype)
+        if action_mask_BKA is None:
+            mask = torch.ones_like(noisy_BKA)
+        else:
+            mask = valid_dims(action_mask_BKA).to(noisy_BKA.dtype)
         x = self.action_in(torch.cat([noisy_BKA, mask], dim=-1)) + self.pos_embed
         cond = context.cond
         for block, mod, joint, kv in zip(self.blocks, time.blocks, context.joint, cond.layers):
