@@ -84,6 +84,16 @@ def test_the_whole_pipeline_runs_and_its_data_is_what_the_expert_recorded(tmp_pa
             np.testing.assert_allclose(seen.state, episode.state[j], rtol=0, atol=4e-3)
     finally:
         env.close()
+    # the release probe on the miniature checkpoint: every 3rd frame of both demonstrations, the release window
+    # found in each (every stored demonstration succeeded, so its gripper opens)
+    from experiments.libero_probe import main as probe_main
+
+    (ckpt,) = (out / "policy" / "runs").glob("*/version_*/checkpoints/last.ckpt")
+    report = probe_main(["--root", str(out / "data"), "--ckpt", str(ckpt), "--out", str(tmp_path / "probe.json")])
+    assert report["demonstrations"] == {row["language"]: 2}
+    assert report["all"]["frames"] == sum(len(range(4, len(e.actions) - 4, 3)) for e in episodes.values())
+    assert 0 < report["release"]["frames"] <= 2 * 3 and 0 <= report["release"]["gripper"] <= 2
+    assert json.loads((tmp_path / "probe.json").read_text()) == report
     # resumable: a second run finds every stage's output and redoes nothing
     hdf5 = (out / "raw" / f"{TASK}_demo.hdf5").stat().st_mtime_ns
     served_bytes = (out / "served" / "task00.jsonl").read_bytes()
