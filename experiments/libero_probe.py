@@ -2,12 +2,12 @@
 "Status"; the measure of docs/experiments.md, 2026-12-24 night).
 
 On the first ``--per-task`` demonstrations of each prompt of a converted dataset, at every ``--stride``-th frame,
-the policy is asked for a chunk from the frame's own observation (the frame 4 steps before and the frame, the
-state, the prompt) with the flow started from zero noise.  The mean absolute error of the chunk's first 4 actions
-against the stored ones is reported in xyz (action units) and on the gripper (-1 open, +1 closed: 2 is fully wrong)
-over three sets of frames: ``all``, the ``release`` window (6 frames before the gripper's last opening to 2 after)
-and the ``carry`` (20 to 7 frames before it).  A policy that misses the release shows as a large release-window
-gripper error while its carry error stays small.
+the policy is asked for a chunk from the frame's own observation (the frame the model's past offset before and the
+frame, the state, the prompt) with the flow started from zero noise.  The mean absolute error of the chunk's first
+4 actions (those the pipeline executes) against the stored ones is reported in xyz (action units) and on the
+gripper (-1 open, +1 closed: 2 is fully wrong) over three sets of frames: ``all``, the ``release`` window (6 frames
+before the gripper's last opening to 2 after) and the ``carry`` (20 to 7 frames before it).  A policy that misses
+the release shows as a large release-window gripper error while its carry error stays small.
 
     python -m experiments.libero_probe --root DATA --ckpt last.ckpt [--per-task 4] [--out probe.json]
 """
@@ -16,14 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-FIRST = 4  # actions compared: the pipeline executes 4 of each chunk
-PAST = 4  # the past frame's offset (the protocol's clip offset -4)
+from experiments.libero_cpu import EXEC_STEPS as FIRST  # actions compared: those the pipeline executes per chunk
 
 
 def release_frame(actions_TA: np.ndarray) -> int | None:
@@ -39,6 +37,7 @@ def probe(root: str | Path, ckpt: str | Path, per_task: int = 4, stride: int = 3
     from vjepa_wam.policy.request import PolicyRequest
 
     policy = WAMPolicy.from_checkpoint(ckpt, noise_seed=0)
+    past = policy.past_offset  # the past frame the model expects, in control steps
     seen: dict[str, int] = {}
     errors: dict[str, list[tuple[float, float]]] = {"all": [], "release": [], "carry": []}
     for ep in iter_episodes(root):
@@ -47,8 +46,8 @@ def probe(root: str | Path, ckpt: str | Path, per_task: int = 4, stride: int = 3
             continue
         seen[prompt] = seen.get(prompt, 0) + 1
         rel = release_frame(ep.actions)
-        steps = list(range(PAST, len(ep.actions) - FIRST, stride))
-        requests = [PolicyRequest(frames={v: np.stack([ep.frames[v][k - PAST], ep.frames[v][k]]) for v in ep.frames},
+        steps = list(range(past, len(ep.actions) - FIRST, stride))
+        requests = [PolicyRequest(frames={v: np.stack([ep.frames[v][k - past], ep.frames[v][k]]) for v in ep.frames},
                                   state=ep.state[k].astype(np.float32), instruction=prompt, episode_id=f"probe/{k}",
                                   noise=np.zeros((policy.chunk, policy.action_dim), np.float32)) for k in steps]
         chunks = [np.asarray(c) for i in range(0, len(requests), batch) for c in policy.act(requests[i:i + batch])]
@@ -80,14 +79,13 @@ def main(argv: Sequence[str] | None = None) -> dict:
         if value < 1:
             p.error(f"{flag} {value}: must be at least 1")
     result = probe(a.root, a.ckpt, a.per_task, a.stride)
-    text = json.dumps(result, indent=1)
     if a.out:
         from vjepa_wam.core.io import write_json_atomic
 
         write_json_atomic(a.out, result)
-    print(text)
+    print(json.dumps(result, indent=1))
     return result
 
 
 if __name__ == "__main__":
-    sys.exit(main() and 0)
+    main()
